@@ -1,0 +1,299 @@
+"""Analysis shown before a change is committed: frequency responses, closed-loop poles, margins.
+
+The closed loop is assembled from the controller's own sections (`controller_state_space`),
+so the discrete poles are those of the loop actually run: the plant discretised by ZOH at the
+controller's rate (the drive holds T_M over a period), the controller's discrete matrices,
+and optionally a one-sample computation delay.
+
+The handlebar has no centring stiffness, so every loop keeps one pole at s = 0 (z = 1): the
+handlebar angle is free to rest anywhere. That rigid-body mode is reported on its own and does
+not count against `stable`; a second pole there (a Jordan block, so a drifting angle) would.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import expm
+
+from controller.assist import AssistConfig, AssistMode, controller_state_space
+from controller.models import closed_loop_eq8, g_h, g_r, plant_state_space
+from controller.params import PlantParams
+from controller.sections import Matrix
+
+RIGID_MODE_TOL = 1e-6
+"""|s| (rad/s) or |z − 1| below which a pole counts as the handlebar's rigid-body mode."""
+
+
+@dataclass(frozen=True)
+class Bode:
+    """One frequency response: magnitude in dB and unwrapped phase in degrees."""
+
+    mag_db: list[float]
+    phase_deg: list[float]
+
+
+def _bode(h: NDArray[np.complex128]) -> Bode:
+    mag = 20.0 * np.log10(np.abs(h))
+    phase = np.degrees(np.unwrap(np.angle(h)))
+    return Bode(mag_db=mag.tolist(), phase_deg=phase.tolist())
+
+
+def frequency_response(
+    config: AssistConfig, f_hz: NDArray[np.float64], actual_plant: PlantParams | None = None
+) -> dict[str, object]:
+    """G_R, G_H and the closed loop θ_H/T_H′ over `f_hz` (Hz): the paper's Fig 13.
+
+    `closed_loop` is eq (8) (continuous design, exact model); `closed_loop_discrete` is the
+    loop actually run (discrete controller, ZOH plant at config.sample_hz, `actual_plant` if
+    given, else the model), evaluated only below the Nyquist frequency (NaN above).
+    """
+    f = np.asarray(f_hz, dtype=float)
+    s = 2j * np.pi * f
+    plant = config.plant
+    q = config.q.response(s)
+    cl_d = discrete_closed_loop_response(config, f, actual_plant)
+    return {
+        "f_hz": f.tolist(),
+        "ideal": _bode(g_r(s, plant)).__dict__,
+        "with_mass": _bode(g_h(s, plant)).__dict__,
+        "closed_loop": _bode(closed_loop_eq8(s, plant, q)).__dict__,
+        "closed_loop_discrete": _bode(cl_d).__dict__,
+    }
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """A closed loop as a state space: input T_H (N·m); outputs θ_H (rad), T_M (N·m), T̂_H (N·m)."""
+
+    A: Matrix
+    B: Matrix
+    C: Matrix
+    D: Matrix
+    discrete: bool
+    dt_s: float | None
+
+
+def closed_loop(
+    config: AssistConfig,
+    discrete: bool,
+    actual_plant: PlantParams | None = None,
+    computation_delay_samples: int = 0,
+) -> ClosedLoop:
+    """Interconnect plant and controller (see module docstring)."""
+    if computation_delay_samples not in (0, 1):
+        raise ValueError("computation_delay_samples must be 0 or 1")
+    if computation_delay_samples and not discrete:
+        raise ValueError("a computation delay only exists in the discrete loop")
+    plant = actual_plant or config.plant
+    Ap, Bp, Cp, _ = plant_state_space(plant)
+    if discrete:
+        Ap, Bp = _zoh(Ap, Bp, config.dt_s)
+    Ac, Bc, Cc, Dc = controller_state_space(config, discrete=discrete)
+    if abs(Dc[0, 1]) > 0.0:
+        raise AssertionError("controller must have no T_M feedthrough")
+    np_, nc = Ap.shape[0], Ac.shape[0]
+    c_theta = Cp[0:1, :]
+    bp_m, bp_h = Bp[:, 0:1], Bp[:, 1:2]
+    bc_t, bc_m, bc_h = Bc[:, 0:1], Bc[:, 1:2], Bc[:, 2:3]
+    # Law output as a function of the loop state [xp, xc] and the input T_H.
+    law_x = np.hstack([Dc[0:1, 0:1] @ c_theta, Cc[0:1, :]])
+    law_u = Dc[0:1, 2:3]
+    est_x = np.hstack([Dc[1:2, 0:1] @ c_theta, Cc[1:2, :]])
+    est_u = Dc[1:2, 2:3]
+    if computation_delay_samples == 0:
+        applied_x, applied_u = law_x, law_u
+        A = np.block([[Ap, np.zeros((np_, nc))], [bc_t @ c_theta, Ac]])
+        A = A + np.vstack([bp_m, bc_m]) @ applied_x
+        B = np.vstack([bp_h, bc_h]) + np.vstack([bp_m, bc_m]) @ applied_u
+        n = np_ + nc
+        out_x = np.vstack([np.hstack([c_theta, np.zeros((1, nc))]), applied_x, est_x])
+        out_u = np.vstack([[[0.0]], applied_u, est_u])
+    else:
+        # Extra state: the command computed last tick, applied during this one.
+        n = np_ + nc + 1
+        A = np.zeros((n, n))
+        A[:np_, :np_] = Ap
+        A[:np_, -1:] = bp_m
+        A[np_ : np_ + nc, :np_] = bc_t @ c_theta
+        A[np_ : np_ + nc, np_ : np_ + nc] = Ac
+        A[np_ : np_ + nc, -1:] = bc_m
+        A[-1:, : np_ + nc] = law_x
+        B = np.vstack([bp_h, bc_h, law_u])
+        applied = np.zeros((1, n))
+        applied[0, -1] = 1.0
+        out_x = np.vstack([np.hstack([c_theta, np.zeros((1, nc + 1))]), applied, np.hstack([est_x, [[0.0]]])])
+        out_u = np.vstack([[[0.0]], [[0.0]], est_u])
+    return ClosedLoop(A=A, B=B, C=out_x, D=out_u, discrete=discrete, dt_s=config.dt_s if discrete else None)
+
+
+def _zoh(A: Matrix, B: Matrix, dt_s: float) -> tuple[Matrix, Matrix]:
+    n, m = A.shape[0], B.shape[1]
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = expm(M * dt_s)
+    return E[:n, :n], E[:n, n:]
+
+
+@dataclass(frozen=True)
+class PoleReport:
+    """Closed-loop poles and the verdict.
+
+    Attributes:
+        poles: every eigenvalue of the loop, (re, im); rad/s (continuous) or the z-plane (discrete).
+        stable: every pole but the single rigid-body one strictly stable.
+        least_stable: the pole closest to instability, excluding the rigid-body mode.
+        stability_margin: −max Re (rad/s) or 1 − max|z| of the remaining poles; > 0 when stable.
+        rigid_body_poles: how many poles sit at s = 0 / z = 1 (1 is expected).
+        least_stable_freq_hz, least_stable_damping: the least-stable pole as a mode (Hz, ζ).
+    """
+
+    poles: list[tuple[float, float]]
+    stable: bool
+    least_stable: tuple[float, float]
+    stability_margin: float
+    rigid_body_poles: int
+    least_stable_freq_hz: float
+    least_stable_damping: float
+
+
+def pole_report(loop: ClosedLoop) -> PoleReport:
+    eig = np.linalg.eigvals(loop.A)
+    if loop.discrete:
+        distance_to_rigid = np.abs(eig - 1.0)
+    else:
+        distance_to_rigid = np.abs(eig)
+    rigid = distance_to_rigid < RIGID_MODE_TOL * (1.0 if loop.discrete else 1.0)
+    rest = eig[~rigid]
+    if loop.discrete:
+        assert loop.dt_s is not None
+        s_equiv = np.log(rest.astype(complex)) / loop.dt_s
+        score = np.abs(rest)
+        worst = int(np.argmax(score))
+        margin = 1.0 - float(score[worst])
+        s_worst = s_equiv[worst]
+    else:
+        worst = int(np.argmax(rest.real))
+        margin = -float(rest.real[worst])
+        s_worst = rest[worst]
+    wn = abs(s_worst)
+    stable = margin > 0.0 and int(rigid.sum()) <= 1
+    return PoleReport(
+        poles=[(float(p.real), float(p.imag)) for p in eig],
+        stable=bool(stable),
+        least_stable=(float(rest[worst].real), float(rest[worst].imag)),
+        stability_margin=margin,
+        rigid_body_poles=int(rigid.sum()),
+        least_stable_freq_hz=float(abs(s_worst.imag) / (2 * math.pi)),
+        least_stable_damping=float(-s_worst.real / wn) if wn > 0 else 0.0,
+    )
+
+
+def stability(
+    config: AssistConfig, actual_plant: PlantParams | None = None, computation_delay_samples: int = 0
+) -> dict[str, PoleReport]:
+    """Continuous loop (design) and discrete loop (as run) pole reports."""
+    return {
+        "continuous": pole_report(closed_loop(config, discrete=False, actual_plant=actual_plant)),
+        "discrete": pole_report(
+            closed_loop(
+                config, discrete=True, actual_plant=actual_plant, computation_delay_samples=computation_delay_samples
+            )
+        ),
+    }
+
+
+def discrete_closed_loop_response(
+    config: AssistConfig, f_hz: NDArray[np.float64], actual_plant: PlantParams | None = None
+) -> NDArray[np.complex128]:
+    """θ_H/T_H of the discrete loop at `f_hz`; NaN at and above Nyquist."""
+    loop = closed_loop(config, discrete=True, actual_plant=actual_plant)
+    f = np.asarray(f_hz, dtype=float)
+    out = np.full(f.shape, np.nan, dtype=complex)
+    below = f < 0.5 * config.sample_hz
+    z = np.exp(2j * np.pi * f[below] * config.dt_s)
+    out[below] = _ss_response(loop.A, loop.B[:, 0], loop.C[0], loop.D[0, 0], z)
+    return out
+
+
+def _ss_response(A: Matrix, b: NDArray[np.float64], c: NDArray[np.float64], d: float, points: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    eye = np.eye(A.shape[0])
+    return np.array([c @ np.linalg.solve(p * eye - A, b) + d for p in points])
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Classical margins of the assist loop broken at the motor-torque input.
+
+    L = −(loop gain of the positive-feedback assist), so the usual negative-feedback
+    definitions apply. None where no crossover exists in the band.
+
+    Attributes:
+        gain_margin_db: the smallest gain margin over the phase crossovers, dB.
+        gain_crossover_hz: frequency of that phase crossover (|L| read there), Hz.
+        phase_margin_deg: the smallest phase margin over the gain crossovers, degrees.
+        phase_crossover_hz: frequency of that gain crossover, Hz.
+    """
+
+    gain_margin_db: float | None
+    gain_margin_freq_hz: float | None
+    phase_margin_deg: float | None
+    phase_margin_freq_hz: float | None
+
+
+def loop_gain(config: AssistConfig, f_hz: NDArray[np.float64], discrete: bool, actual_plant: PlantParams | None = None) -> NDArray[np.complex128]:
+    """L(jω) (negative-feedback convention) with the loop broken at the applied T_M."""
+    plant = actual_plant or config.plant
+    if config.mode in (AssistMode.OFF, AssistMode.PROPORTIONAL):
+        return np.zeros(len(f_hz), dtype=complex)
+    Ap, Bp, Cp, _ = plant_state_space(plant)
+    if discrete:
+        Ap, Bp = _zoh(Ap, Bp, config.dt_s)
+    Ac, Bc, Cc, Dc = controller_state_space(config, discrete=discrete)
+    f = np.asarray(f_hz, dtype=float)
+    pts = np.exp(2j * np.pi * f * config.dt_s) if discrete else 2j * np.pi * f
+    gm = _ss_response(Ap, Bp[:, 0], Cp[0], 0.0, pts)
+    c_theta = _ss_response(Ac, Bc[:, 0], Cc[0], Dc[0, 0], pts)
+    c_torque = _ss_response(Ac, Bc[:, 1], Cc[0], Dc[0, 1], pts)
+    return -(c_theta * gm + c_torque)
+
+
+def margins(config: AssistConfig, discrete: bool = True, actual_plant: PlantParams | None = None, n: int = 4000) -> Margins:
+    """Gain and phase margins on a log grid from 1 mHz to Nyquist (or 1 kHz continuous)."""
+    f_max = 0.499 * config.sample_hz if discrete else 1000.0
+    f = np.logspace(-3, math.log10(f_max), n)
+    L = loop_gain(config, f, discrete, actual_plant)
+    if not np.any(L):
+        return Margins(None, None, None, None)
+    mag = np.abs(L)
+    phase = np.unwrap(np.angle(L))
+    gm_db: float | None = None
+    gm_f: float | None = None
+    # Phase crossovers: phase ≡ −180° (mod 360°).
+    wrapped = (phase + math.pi) / (2 * math.pi)
+    for i in np.nonzero(np.diff(np.floor(wrapped)))[0]:
+        frac = _crossing(wrapped[i] - math.floor(wrapped[i + 1]) if wrapped[i + 1] > wrapped[i] else wrapped[i] - math.floor(wrapped[i]), wrapped[i + 1] - wrapped[i])
+        m = mag[i] + frac * (mag[i + 1] - mag[i])
+        value = -20.0 * math.log10(m)
+        if gm_db is None or value < gm_db:
+            gm_db, gm_f = value, float(f[i] + frac * (f[i + 1] - f[i]))
+    pm: float | None = None
+    pm_f: float | None = None
+    log_mag = np.log(mag)
+    for i in np.nonzero(np.diff(np.sign(log_mag)))[0]:
+        frac = float(-log_mag[i] / (log_mag[i + 1] - log_mag[i]))
+        ph = phase[i] + frac * (phase[i + 1] - phase[i])
+        value = (math.degrees(ph) + 180.0) % 360.0
+        value = value - 360.0 if value > 180.0 else value
+        if pm is None or value < pm:
+            pm, pm_f = value, float(f[i] + frac * (f[i + 1] - f[i]))
+    return Margins(gm_db, gm_f, pm, pm_f)
+
+
+def _crossing(offset: float, span: float) -> float:
+    if span == 0:
+        return 0.0
+    return float(min(max(abs(offset) / abs(span), 0.0), 1.0))

@@ -1,0 +1,248 @@
+"""Second-order sections in a scaled state space, and cascades of them.
+
+Every filter in the controller is a cascade of sections of the form
+
+    H(s) = (b2·s̃² + b1·s̃ + b0) / (s̃² + a·s̃ + 1),     s̃ = s/ω,
+
+realised with the scaled states x1 = z, x2 = ż/ω of z = u/(s̃² + a·s̃ + 1). Every entry
+of A and B is then of the order of ω, whatever ω is, so a cascade stays well conditioned
+from 0.5 Hz to 200 Hz, where a single `tf2ss` of the expanded 4th-order polynomial
+(leading coefficient 1/ω_c⁴ ≈ 1e-13 at 200 Hz) is not. Each section is discretised once
+(`scipy.signal.cont2discrete`) and then stepped with plain floats, which at this size is
+several times faster per tick than numpy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.signal import cont2discrete
+
+DiscretizationMethod = Literal["bilinear", "zoh"]
+Matrix = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SectionSpec:
+    """One continuous second-order section (see module docstring).
+
+    Attributes:
+        omega_rad_s: the section's natural frequency ω, rad/s.
+        damping: a = 2ζ of the normalised denominator s̃² + a·s̃ + 1.
+        b2, b1, b0: numerator coefficients in powers of s̃ (so b0 is the DC gain).
+    """
+
+    omega_rad_s: float
+    damping: float
+    b2: float = 0.0
+    b1: float = 0.0
+    b0: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.omega_rad_s) and self.omega_rad_s > 0.0):
+            raise ValueError(f"section natural frequency must be positive, got {self.omega_rad_s!r}")
+        if not (math.isfinite(self.damping) and self.damping > 0.0):
+            raise ValueError(f"section damping must be positive (stable section), got {self.damping!r}")
+
+    @staticmethod
+    def from_physical(
+        omega_rad_s: float, damping: float, s2: float = 0.0, s1: float = 0.0, s0: float = 1.0
+    ) -> "SectionSpec":
+        """Section with numerator s2·s² + s1·s + s0 in powers of the physical s."""
+        return SectionSpec(omega_rad_s, damping, s2 * omega_rad_s**2, s1 * omega_rad_s, s0)
+
+    def continuous(self) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+        """(A, B, C, D) of the scaled continuous realisation."""
+        w, a = self.omega_rad_s, self.damping
+        A = np.array([[0.0, w], [-w, -a * w]])
+        B = np.array([[0.0], [w]])
+        C = np.array([[self.b0 - self.b2, self.b1 - a * self.b2]])
+        D = np.array([[self.b2]])
+        return A, B, C, D
+
+    def response(self, s: NDArray[np.complex128] | complex) -> NDArray[np.complex128]:
+        """H(s) evaluated directly from the factored form (no polynomial expansion)."""
+        st = np.asarray(s, dtype=complex) / self.omega_rad_s
+        return (self.b2 * st**2 + self.b1 * st + self.b0) / (st**2 + self.damping * st + 1.0)
+
+    @property
+    def strictly_proper(self) -> bool:
+        return self.b2 == 0.0
+
+
+class DiscreteSection:
+    """A `SectionSpec` discretised at `dt_s`, stepped with Python floats.
+
+    `output(u)` gives y(k) = C·ξ(k) + D·u(k) without touching the state;
+    `update(u)` advances ξ(k) → ξ(k+1). The discrete state ξ relates to the continuous
+    one x by x = (I − ½·T·A)⁻¹(ξ + ½·T·B·u) for the bilinear method and x = ξ for ZOH;
+    `retune` uses that to carry the physical state (z, ż) over to new coefficients.
+    """
+
+    __slots__ = ("spec", "dt_s", "method", "a11", "a12", "a21", "a22", "b1", "b2", "c1", "c2", "d", "x1", "x2", "last_input")
+
+    def __init__(self, spec: SectionSpec, dt_s: float, method: DiscretizationMethod) -> None:
+        self.dt_s = dt_s
+        self.method = method
+        self.x1 = 0.0
+        self.x2 = 0.0
+        self.last_input = 0.0
+        self._set_spec(spec)
+
+    def _set_spec(self, spec: SectionSpec) -> None:
+        self.spec = spec
+        Ad, Bd, Cd, Dd = self.discrete_matrices(spec)
+        self.a11, self.a12, self.a21, self.a22 = (float(v) for v in Ad.ravel())
+        self.b1, self.b2 = (float(v) for v in Bd.ravel())
+        self.c1, self.c2 = (float(v) for v in Cd.ravel())
+        self.d = float(Dd[0, 0])
+
+    def discrete_matrices(self, spec: SectionSpec | None = None) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+        """(Ad, Bd, Cd, Dd) of the section (this one's spec by default)."""
+        spec = spec or self.spec
+        Ad, Bd, Cd, Dd, _ = cont2discrete(spec.continuous(), self.dt_s, method=self.method)
+        return np.asarray(Ad), np.asarray(Bd), np.asarray(Cd), np.asarray(Dd)
+
+    def output(self, u: float) -> float:
+        return self.c1 * self.x1 + self.c2 * self.x2 + self.d * u
+
+    def update(self, u: float) -> None:
+        x1 = self.x1
+        self.x1 = self.a11 * x1 + self.a12 * self.x2 + self.b1 * u
+        self.x2 = self.a21 * x1 + self.a22 * self.x2 + self.b2 * u
+        self.last_input = u
+
+    def _continuous_state(self, u: float) -> tuple[float, float]:
+        if self.method == "zoh":
+            return self.x1, self.x2
+        A, B, _, _ = self.spec.continuous()
+        ima = np.eye(2) - 0.5 * self.dt_s * A
+        x = np.linalg.solve(ima, np.array([self.x1, self.x2]) + 0.5 * self.dt_s * B[:, 0] * u)
+        return float(x[0]), float(x[1])
+
+    def _set_continuous_state(self, x1: float, x2: float, u: float) -> None:
+        if self.method == "zoh":
+            self.x1, self.x2 = x1, x2
+            return
+        A, B, _, _ = self.spec.continuous()
+        ima = np.eye(2) - 0.5 * self.dt_s * A
+        xi = ima @ np.array([x1, x2]) - 0.5 * self.dt_s * B[:, 0] * u
+        self.x1, self.x2 = float(xi[0]), float(xi[1])
+
+    def retune(self, spec: SectionSpec) -> None:
+        """Switch to new coefficients keeping the section's internal z and ż continuous."""
+        z, zdot_scaled = self._continuous_state(self.last_input)
+        zdot = zdot_scaled * self.spec.omega_rad_s
+        self._set_spec(spec)
+        self._set_continuous_state(z, zdot / spec.omega_rad_s, self.last_input)
+
+    def reset(self) -> None:
+        self.x1 = self.x2 = self.last_input = 0.0
+
+    def steady_state(self, u: float) -> None:
+        """Put the section at rest for a constant input u (z = u, ż = 0)."""
+        self._set_continuous_state(u, 0.0, u)
+        self.last_input = u
+
+
+class SectionCascade:
+    """Sections in series, the filter blocks of the controller.
+
+    Args:
+        specs: the continuous sections, input side first.
+        dt_s: sample period, s.
+        method: discretisation of every section but possibly the first.
+        first_method: discretisation of the first section. Use "zoh" for a block fed by
+            the motor torque: the drive holds each command over the period, so ZOH is the
+            exact discrete equivalent there, and it leaves the block with no feedthrough
+            (its output at tick k never depends on the command being computed at tick k).
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[SectionSpec],
+        dt_s: float,
+        method: DiscretizationMethod = "bilinear",
+        first_method: DiscretizationMethod | None = None,
+    ) -> None:
+        if not specs:
+            raise ValueError("a cascade needs at least one section")
+        methods = [first_method or method] + [method] * (len(specs) - 1)
+        self.sections = [DiscreteSection(spec, dt_s, m) for spec, m in zip(specs, methods)]
+
+    @property
+    def specs(self) -> list[SectionSpec]:
+        return [section.spec for section in self.sections]
+
+    @property
+    def has_feedthrough(self) -> bool:
+        """True when the output at tick k depends on the input at tick k."""
+        return all(section.d != 0.0 for section in self.sections)
+
+    def output(self, u: float) -> float:
+        """y(k) for input u(k), state unchanged."""
+        for section in self.sections:
+            u = section.output(u)
+        return u
+
+    def update(self, u: float) -> None:
+        """Advance one tick with input u(k)."""
+        for section in self.sections:
+            y = section.output(u)
+            section.update(u)
+            u = y
+
+    def step(self, u: float) -> float:
+        """`output` then `update` in one pass; returns y(k)."""
+        for section in self.sections:
+            y = section.output(u)
+            section.update(u)
+            u = y
+        return u
+
+    def retune(self, specs: Sequence[SectionSpec]) -> None:
+        """New coefficients with the same structure, bumplessly (see `DiscreteSection.retune`)."""
+        if len(specs) != len(self.sections):
+            raise ValueError("retune must keep the number of sections")
+        for section, spec in zip(self.sections, specs):
+            section.retune(spec)
+
+    def reset(self) -> None:
+        for section in self.sections:
+            section.reset()
+
+    def steady_state(self, u: float) -> None:
+        """Put every section at rest for a constant input u."""
+        for section in self.sections:
+            section.steady_state(u)
+            u = section.spec.b0 * u
+
+    def discrete_ss(self) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+        """(A, B, C, D) of the whole discrete cascade, for analysis."""
+        return series([s.discrete_matrices() for s in self.sections])
+
+    def continuous_ss(self) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+        """(A, B, C, D) of the continuous cascade the discrete one approximates."""
+        return series([s.spec.continuous() for s in self.sections])
+
+    def continuous_response(self, s: NDArray[np.complex128]) -> NDArray[np.complex128]:
+        out = np.ones_like(np.asarray(s, dtype=complex))
+        for section in self.sections:
+            out = out * section.spec.response(s)
+        return out
+
+
+def series(blocks: Sequence[tuple[Matrix, Matrix, Matrix, Matrix]]) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+    """Series connection of SISO state-space blocks, input side first (continuous or discrete alike)."""
+    A, B, C, D = blocks[0]
+    for A2, B2, C2, D2 in blocks[1:]:
+        n1, n2 = A.shape[0], A2.shape[0]
+        A = np.block([[A, np.zeros((n1, n2))], [B2 @ C, A2]])
+        B = np.vstack([B, B2 @ D])
+        C = np.hstack([D2 @ C, C2])
+        D = D2 @ D
+    return A, B, C, D
