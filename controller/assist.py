@@ -62,7 +62,7 @@ class AssistConfig:
     """
 
     plant: PlantParams = field(default_factory=default_params)
-    omega_c_hz: float = 10.0
+    omega_c_hz: float = 8.0
     mode: AssistMode = AssistMode.DOB
     proportional_gain: float = 1.0
     q_variant: QVariant = QVariant.BUTTERWORTH
