@@ -233,9 +233,9 @@ class Margins:
 
     Attributes:
         gain_margin_db: the smallest gain margin over the phase crossovers, dB.
-        gain_crossover_hz: frequency of that phase crossover (|L| read there), Hz.
-        phase_margin_deg: the smallest phase margin over the gain crossovers, degrees.
-        phase_crossover_hz: frequency of that gain crossover, Hz.
+        gain_margin_freq_hz: frequency of that phase crossover, Hz.
+        phase_margin_deg: the phase margin of smallest magnitude over the gain crossovers, degrees.
+        phase_margin_freq_hz: frequency of that gain crossover, Hz.
     """
 
     gain_margin_db: float | None
@@ -269,31 +269,25 @@ def margins(config: AssistConfig, discrete: bool = True, actual_plant: PlantPara
     if not np.any(L):
         return Margins(None, None, None, None)
     mag = np.abs(L)
-    phase = np.unwrap(np.angle(L))
     gm_db: float | None = None
     gm_f: float | None = None
-    # Phase crossovers: phase ≡ −180° (mod 360°).
-    wrapped = (phase + math.pi) / (2 * math.pi)
-    for i in np.nonzero(np.diff(np.floor(wrapped)))[0]:
-        frac = _crossing(wrapped[i] - math.floor(wrapped[i + 1]) if wrapped[i + 1] > wrapped[i] else wrapped[i] - math.floor(wrapped[i]), wrapped[i + 1] - wrapped[i])
-        m = mag[i] + frac * (mag[i + 1] - mag[i])
-        value = -20.0 * math.log10(m)
+    # Phase crossovers: L real and negative, i.e. Im L changes sign while Re L < 0.
+    for i in np.nonzero(np.diff(np.sign(L.imag)) != 0)[0]:
+        frac = float(L.imag[i] / (L.imag[i] - L.imag[i + 1]))
+        at = L[i] + frac * (L[i + 1] - L[i])
+        if at.real >= 0.0:
+            continue
+        value = -20.0 * math.log10(abs(at.real))
         if gm_db is None or value < gm_db:
             gm_db, gm_f = value, float(f[i] + frac * (f[i + 1] - f[i]))
     pm: float | None = None
     pm_f: float | None = None
     log_mag = np.log(mag)
-    for i in np.nonzero(np.diff(np.sign(log_mag)))[0]:
+    for i in np.nonzero(np.diff(np.sign(log_mag)) != 0)[0]:
         frac = float(-log_mag[i] / (log_mag[i + 1] - log_mag[i]))
-        ph = phase[i] + frac * (phase[i + 1] - phase[i])
-        value = (math.degrees(ph) + 180.0) % 360.0
+        at = L[i] + frac * (L[i + 1] - L[i])
+        value = math.degrees(math.atan2(at.imag, at.real)) + 180.0
         value = value - 360.0 if value > 180.0 else value
-        if pm is None or value < pm:
+        if pm is None or abs(value) < abs(pm):
             pm, pm_f = value, float(f[i] + frac * (f[i + 1] - f[i]))
     return Margins(gm_db, gm_f, pm, pm_f)
-
-
-def _crossing(offset: float, span: float) -> float:
-    if span == 0:
-        return 0.0
-    return float(min(max(abs(offset) / abs(span), 0.0), 1.0))
