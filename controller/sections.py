@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 from scipy.signal import cont2discrete
 
 DiscretizationMethod = Literal["bilinear", "zoh"]
+PREWARP_BELOW_DAMPING = 0.2
+"""Sections with a = 2ζ below this are prewarped at their natural frequency (Tustin only)."""
 Matrix = NDArray[np.float64]
 
 
@@ -83,11 +85,12 @@ class DiscreteSection:
     `retune` uses that to carry the physical state (z, ż) over to new coefficients.
     """
 
-    __slots__ = ("spec", "dt_s", "method", "a11", "a12", "a21", "a22", "b1", "b2", "c1", "c2", "d", "x1", "x2", "last_input")
+    __slots__ = ("spec", "dt_s", "method", "prewarp", "a11", "a12", "a21", "a22", "b1", "b2", "c1", "c2", "d", "x1", "x2", "last_input")
 
-    def __init__(self, spec: SectionSpec, dt_s: float, method: DiscretizationMethod) -> None:
+    def __init__(self, spec: SectionSpec, dt_s: float, method: DiscretizationMethod, prewarp: bool = False) -> None:
         self.dt_s = dt_s
         self.method = method
+        self.prewarp = prewarp
         self.x1 = 0.0
         self.x2 = 0.0
         self.last_input = 0.0
@@ -104,8 +107,16 @@ class DiscreteSection:
     def discrete_matrices(self, spec: SectionSpec | None = None) -> tuple[Matrix, Matrix, Matrix, Matrix]:
         """(Ad, Bd, Cd, Dd) of the section (this one's spec by default)."""
         spec = spec or self.spec
-        Ad, Bd, Cd, Dd, _ = cont2discrete(spec.continuous(), self.dt_s, method=self.method)
+        Ad, Bd, Cd, Dd, _ = cont2discrete(spec.continuous(), self._tustin_dt(spec), method=self.method)
         return np.asarray(Ad), np.asarray(Bd), np.asarray(Cd), np.asarray(Dd)
+
+    def _tustin_dt(self, spec: SectionSpec) -> float:
+        """The period the bilinear map is built with: T, or with prewarping the T′ for which
+        Tustin maps s = jω_n exactly onto z = e^{jω_n·T} (T′ = 2·tan(ω_n·T/2)/ω_n)."""
+        if self.method != "bilinear" or not self.prewarp:
+            return self.dt_s
+        half = 0.5 * spec.omega_rad_s * self.dt_s
+        return 2.0 * math.tan(half) / spec.omega_rad_s
 
     def output(self, u: float) -> float:
         return self.c1 * self.x1 + self.c2 * self.x2 + self.d * u
@@ -120,8 +131,9 @@ class DiscreteSection:
         if self.method == "zoh":
             return self.x1, self.x2
         A, B, _, _ = self.spec.continuous()
-        ima = np.eye(2) - 0.5 * self.dt_s * A
-        x = np.linalg.solve(ima, np.array([self.x1, self.x2]) + 0.5 * self.dt_s * B[:, 0] * u)
+        dt = self._tustin_dt(self.spec)
+        ima = np.eye(2) - 0.5 * dt * A
+        x = np.linalg.solve(ima, np.array([self.x1, self.x2]) + 0.5 * dt * B[:, 0] * u)
         return float(x[0]), float(x[1])
 
     def _set_continuous_state(self, x1: float, x2: float, u: float) -> None:
@@ -129,8 +141,9 @@ class DiscreteSection:
             self.x1, self.x2 = x1, x2
             return
         A, B, _, _ = self.spec.continuous()
-        ima = np.eye(2) - 0.5 * self.dt_s * A
-        xi = ima @ np.array([x1, x2]) - 0.5 * self.dt_s * B[:, 0] * u
+        dt = self._tustin_dt(self.spec)
+        ima = np.eye(2) - 0.5 * dt * A
+        xi = ima @ np.array([x1, x2]) - 0.5 * dt * B[:, 0] * u
         self.x1, self.x2 = float(xi[0]), float(xi[1])
 
     def retune(self, spec: SectionSpec) -> None:
@@ -160,6 +173,12 @@ class SectionCascade:
             the motor torque: the drive holds each command over the period, so ZOH is the
             exact discrete equivalent there, and it leaves the block with no feedthrough
             (its output at tick k never depends on the command being computed at tick k).
+
+    Lightly damped sections (a < `PREWARP_BELOW_DAMPING`, i.e. the motor-on-spring resonance
+    with ζ ≈ 0.004) are prewarped at their natural frequency: plain Tustin would move that
+    peak by (πfT)²/3 of its frequency, a quarter of its half-power bandwidth at 17 Hz and 1 kHz.
+    The Q sections are not prewarped, since that would rescale every lower frequency, and the
+    DOB depends on the low-frequency (viscous) terms being exact.
     """
 
     def __init__(
@@ -172,7 +191,10 @@ class SectionCascade:
         if not specs:
             raise ValueError("a cascade needs at least one section")
         methods = [first_method or method] + [method] * (len(specs) - 1)
-        self.sections = [DiscreteSection(spec, dt_s, m) for spec, m in zip(specs, methods)]
+        self.sections = [
+            DiscreteSection(spec, dt_s, m, prewarp=spec.damping < PREWARP_BELOW_DAMPING)
+            for spec, m in zip(specs, methods)
+        ]
 
     @property
     def specs(self) -> list[SectionSpec]:

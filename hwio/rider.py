@@ -1,0 +1,225 @@
+"""The simulated rider: a target handlebar-angle profile tracked by a human-like impedance.
+
+A rider does not apply a torque profile; they aim the handlebar at an angle and their arms
+act as a spring–damper around that aim (an impedance, as in the human motor-control
+literature). So the rider torque is
+
+    T_H = sat( K·(θ_ref − θ_H) + B·(ω_ref − ω_H),  ±T_max )
+
+with human-scale gains: K of tens of N·m/rad, B of a few N·m·s/rad, T_max ≈ 25 N·m (two
+arms on a ~0.3 m lever). T_H is the quantity the assist should make smaller: the rider
+aims the same way whatever the load, and a heavier or stickier handlebar lags the aim
+more, which the impedance turns into more torque — as a person feels it.
+
+Profiles (`PROFILES`) give θ_ref(t) (rad) and its rate ω_ref(t) (rad/s):
+
+    hold               constant angle
+    alternating_30deg  the paper's experiment (Section VI): 30° counter-clockwise, then
+                       clockwise, alternately, with minimum-jerk strokes and dwells
+    sine               A·sin(2π f t)
+    chirp              linear chirp f0 → f1 over a duration, then repeats
+    step               0 until t_step, then a constant angle
+    recorded           a CSV of (t_s, theta_deg) samples, linearly interpolated
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+ProfileFn = Callable[[float], tuple[float, float]]
+"""t (s) → (θ_ref rad, ω_ref rad/s)."""
+
+
+def _finite(name: str, value: Any, low: float | None = None, high: float | None = None) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if low is not None and v < low:
+        raise ValueError(f"{name} must be ≥ {low}, got {v}")
+    if high is not None and v > high:
+        raise ValueError(f"{name} must be ≤ {high}, got {v}")
+    return v
+
+
+def _min_jerk(fraction: float) -> tuple[float, float]:
+    """Minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ and ds/dτ, for τ in [0, 1]."""
+    t = min(max(fraction, 0.0), 1.0)
+    s = t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+    ds = 30.0 * t * t * (1.0 - t) * (1.0 - t)
+    return s, ds
+
+
+def hold_profile(angle_deg: float = 0.0) -> ProfileFn:
+    theta = math.radians(_finite("angle_deg", angle_deg, -90.0, 90.0))
+    return lambda t: (theta, 0.0)
+
+
+def alternating_profile(
+    amplitude_deg: float = 30.0,
+    ccw_stroke_s: float = 1.0,
+    cw_stroke_s: float = 1.0,
+    dwell_s: float = 0.5,
+    start_s: float = 0.5,
+) -> ProfileFn:
+    """The paper's "30 degrees counterclockwise, clockwise alternately".
+
+    From 0 the rider turns to +A (counter-clockwise, half a stroke), dwells, turns to −A
+    over `cw_stroke_s`, dwells, turns back to +A over `ccw_stroke_s`, and so on. Each
+    stroke is a minimum-jerk move. Stroke times of the two directions may differ: the
+    calibration (docs/hwio.md) uses that to reproduce the paper's asymmetric torque range.
+    """
+    amp = math.radians(_finite("amplitude_deg", amplitude_deg, 0.0, 90.0))
+    t_ccw = _finite("ccw_stroke_s", ccw_stroke_s, 0.05, 60.0)
+    t_cw = _finite("cw_stroke_s", cw_stroke_s, 0.05, 60.0)
+    dwell = _finite("dwell_s", dwell_s, 0.0, 60.0)
+    t0 = _finite("start_s", start_s, 0.0, 60.0)
+    first = 0.5 * t_ccw  # 0 → +A covers half the angle of a full stroke
+    cycle = t_cw + dwell + t_ccw + dwell
+
+    def profile(t: float) -> tuple[float, float]:
+        if t < t0:
+            return 0.0, 0.0
+        tau = t - t0
+        if tau < first:
+            s, ds = _min_jerk(tau / first)
+            return amp * s, amp * ds / first
+        tau -= first
+        if tau < dwell:
+            return amp, 0.0
+        tau = (tau - dwell) % cycle
+        if tau < t_cw:  # +A → −A
+            s, ds = _min_jerk(tau / t_cw)
+            return amp - 2.0 * amp * s, -2.0 * amp * ds / t_cw
+        tau -= t_cw
+        if tau < dwell:
+            return -amp, 0.0
+        tau -= dwell
+        if tau < t_ccw:  # −A → +A
+            s, ds = _min_jerk(tau / t_ccw)
+            return -amp + 2.0 * amp * s, 2.0 * amp * ds / t_ccw
+        return amp, 0.0
+
+    return profile
+
+
+def sine_profile(amplitude_deg: float = 30.0, freq_hz: float = 0.5) -> ProfileFn:
+    amp = math.radians(_finite("amplitude_deg", amplitude_deg, 0.0, 90.0))
+    w = 2.0 * math.pi * _finite("freq_hz", freq_hz, 0.0, 20.0)
+    return lambda t: (amp * math.sin(w * t), amp * w * math.cos(w * t))
+
+
+def chirp_profile(
+    amplitude_deg: float = 10.0, f0_hz: float = 0.1, f1_hz: float = 3.0, duration_s: float = 20.0
+) -> ProfileFn:
+    """Linear chirp: phase φ(t) = 2π(f0·t + (f1 − f0)·t²/(2T)), repeating every T."""
+    amp = math.radians(_finite("amplitude_deg", amplitude_deg, 0.0, 90.0))
+    f0 = _finite("f0_hz", f0_hz, 0.0, 20.0)
+    f1 = _finite("f1_hz", f1_hz, 0.0, 20.0)
+    period = _finite("duration_s", duration_s, 0.1, 3600.0)
+    rate = (f1 - f0) / period
+
+    def profile(t: float) -> tuple[float, float]:
+        tau = t % period
+        phase = 2.0 * math.pi * (f0 * tau + 0.5 * rate * tau * tau)
+        freq = f0 + rate * tau
+        return amp * math.sin(phase), amp * 2.0 * math.pi * freq * math.cos(phase)
+
+    return profile
+
+
+def step_profile(step_deg: float = 10.0, at_s: float = 0.5) -> ProfileFn:
+    theta = math.radians(_finite("step_deg", step_deg, -90.0, 90.0))
+    t_step = _finite("at_s", at_s, 0.0, 3600.0)
+    return lambda t: ((theta, 0.0) if t >= t_step else (0.0, 0.0))
+
+
+def recorded_profile(path: str) -> ProfileFn:
+    """A recorded aim from a CSV with a header `t_s,theta_deg` (extra columns ignored).
+
+    Linear interpolation between samples; before the first and after the last sample the
+    end values are held. ω_ref is the slope of the segment.
+    """
+    file = Path(str(path))
+    if not file.is_file():
+        raise ValueError(f"recorded profile {file} does not exist")
+    times: list[float] = []
+    angles: list[float] = []
+    with file.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        if reader.fieldnames is None or not {"t_s", "theta_deg"} <= set(reader.fieldnames):
+            raise ValueError(f"{file}: CSV needs the columns t_s and theta_deg, got {reader.fieldnames}")
+        for line, row in enumerate(reader, start=2):
+            t = _finite(f"{file}:{line} t_s", row["t_s"])
+            if times and t <= times[-1]:
+                raise ValueError(f"{file}:{line}: t_s must increase strictly")
+            times.append(t)
+            angles.append(math.radians(_finite(f"{file}:{line} theta_deg", row["theta_deg"], -90.0, 90.0)))
+    if len(times) < 2:
+        raise ValueError(f"{file}: a recorded profile needs at least two samples")
+
+    def profile(t: float) -> tuple[float, float]:
+        if t <= times[0]:
+            return angles[0], 0.0
+        if t >= times[-1]:
+            return angles[-1], 0.0
+        i = bisect.bisect_right(times, t) - 1
+        slope = (angles[i + 1] - angles[i]) / (times[i + 1] - times[i])
+        return angles[i] + slope * (t - times[i]), slope
+
+    return profile
+
+
+PROFILES: dict[str, Callable[..., ProfileFn]] = {
+    "hold": hold_profile,
+    "alternating_30deg": alternating_profile,
+    "sine": sine_profile,
+    "chirp": chirp_profile,
+    "step": step_profile,
+    "recorded": recorded_profile,
+}
+
+
+def make_profile(name: str, params: Mapping[str, Any] | None = None) -> ProfileFn:
+    """Build a profile by name; ValueError names the bad profile or parameter."""
+    try:
+        factory = PROFILES[name]
+    except KeyError:
+        raise ValueError(f"unknown rider profile {name!r}; known: {sorted(PROFILES)}") from None
+    try:
+        return factory(**dict(params or {}))
+    except TypeError as exc:
+        raise ValueError(f"bad parameters for rider profile {name!r}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class RiderImpedance:
+    """The rider's arms as a spring–damper around the aimed angle.
+
+    Attributes:
+        stiffness_nm_per_rad: K, N·m/rad.
+        damping_nms_per_rad: B, N·m·s/rad.
+        max_torque_nm: |T_H| limit, N·m (what two arms can give on the bar).
+    """
+
+    stiffness_nm_per_rad: float = 60.0
+    damping_nms_per_rad: float = 4.0
+    max_torque_nm: float = 25.0
+
+    def __post_init__(self) -> None:
+        _finite("stiffness_nm_per_rad", self.stiffness_nm_per_rad, 0.0, 1000.0)
+        _finite("damping_nms_per_rad", self.damping_nms_per_rad, 0.0, 100.0)
+        _finite("max_torque_nm", self.max_torque_nm, 0.0, 200.0)
+
+    def torque(self, theta_ref: float, omega_ref: float, theta: float, omega: float) -> float:
+        """T_H, N·m, for the aim (rad, rad/s) and the handlebar state (rad, rad/s)."""
+        t = self.stiffness_nm_per_rad * (theta_ref - theta) + self.damping_nms_per_rad * (omega_ref - omega)
+        limit = self.max_torque_nm
+        return limit if t > limit else (-limit if t < -limit else t)

@@ -1,0 +1,45 @@
+"""The one settings object of the server (pydantic-settings; environment prefix POWERSTEER_).
+
+Every field can be given as an environment variable, e.g. POWERSTEER_BACKEND=can,
+POWERSTEER_TOKEN=…, POWERSTEER_HEARTBEAT_TIMEOUT_S=0.5; the CLI builds one from its options.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from controller.limiter import TORQUE_LIMIT_CEILING_NM
+
+
+class Settings(BaseSettings):
+    """Server, loop, backend and safety settings (SI units as named)."""
+
+    model_config = SettingsConfigDict(env_prefix="POWERSTEER_", extra="forbid", validate_default=True)
+
+    host: str = Field("127.0.0.1", description="Address the REST server binds to; anything but loopback makes a token mandatory.")
+    port: int = Field(8000, ge=0, le=65535, description="REST port (0 = ephemeral).")
+    viser_port: int | None = Field(8080, ge=0, le=65535, description="Port of the live 3-D view; None/0 = no view.")
+    backend: Literal["sim", "can"] = Field("sim", description="Hardware backend: the simulated bike or the CAN bike.")
+    can_interface: str = Field("socketcan", description="python-can interface (socketcan, virtual, pcan, …).")
+    can_channel: str = Field("can0", description="python-can channel.")
+    can_bitrate: int = Field(500_000, gt=0, description="CAN bitrate, bit/s.")
+    backend_options: dict[str, Any] = Field(default_factory=dict, description="Extra keyword options for the backend constructor.")
+    token: str | None = Field(None, description="Bearer token for writes (PATCH/POST). Generated when bound off loopback and unset.")
+    data_dir: Path = Field(Path("data"), description="Where recordings and reproductions are written.")
+    sample_hz: float = Field(1000.0, ge=100.0, le=10_000.0, description="Controller rate, Hz.")
+    free_run: bool = Field(False, description="Sim backend only: run as fast as possible instead of in real time.")
+    heartbeat_timeout_s: float | None = Field(None, gt=0.0, description="Client heartbeat lapse → safe state, s; None = no heartbeat required.")
+    watchdog_s: float | None = Field(0.1, gt=0.0, description="A gap between loop ticks longer than this → safe state, s; None = off.")
+    torque_limit_nm: float = Field(5.0, gt=0.0, le=TORQUE_LIMIT_CEILING_NM, description="Initial |T_M| limit, N·m.")
+    torque_slew_nm_per_s: float = Field(200.0, gt=0.0, le=1e5, description="Initial T_M slew-rate limit, N·m/s.")
+    safe_ramp_s: float = Field(0.05, gt=0.0, le=1.0, description="In the safe state T_M reaches 0 within this time, s.")
+    omega_c_hz: float = Field(8.0, ge=0.5, le=200.0, description="Initial Q-filter cut-off, Hz.")
+    spring: Literal["A", "B"] = Field("B", description="Spring set the controller's model assumes.")
+    assist_mode: Literal["off", "proportional", "proportional_estimated", "dob"] = Field("dob", description="Initial assist law.")
+    proportional_gain: float = Field(1.0, ge=0.0, le=20.0, description="Initial K_p of the proportional laws.")
+    telemetry_capacity: int = Field(20_000, ge=100, description="Rows kept in the telemetry ring (20 s at 1 kHz).")
+    start_in_safe_state: bool = Field(False, description="Start latched in the safe state (needs POST /api/reset).")

@@ -1,0 +1,120 @@
+"""A stand-in for `server.runner.LoopRunner` with the same public surface, for unit tests of web/.
+
+A thread writes a `TelemetryRing` at `sample_hz` (in batches every 10 ms) with a swept
+sinusoid for θ_H; config changes are guarded with the real `controller.analysis.stability`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import replace
+from typing import Any
+
+from controller.analysis import stability
+from controller.assist import AssistConfig
+from controller.telemetry import TelemetryRing
+
+
+class FakeChangeRefused(Exception):
+    """Same shape as `server.runner.ChangeRefused`: `.status_code` and `.detail`."""
+
+    def __init__(self, status_code: int, detail: Any) -> None:
+        super().__init__(str(detail))
+        self.status_code = status_code
+        self.detail = detail
+
+
+class FakeRunner:
+    """Methods of the LoopRunner contract; all return plain dicts."""
+
+    def __init__(self, sample_hz: float = 1000.0) -> None:
+        self.telemetry = TelemetryRing(int(sample_hz * 120))
+        self._config: dict[str, Any] = {
+            "omega_c_hz": 8.0,
+            "spring": "B",
+            "assist_mode": "dob",
+            "proportional_gain": 1.0,
+            "torque_limit_nm": 5.0,
+            "torque_slew_nm_per_s": 200.0,
+            "sample_hz": sample_hz,
+        }
+        self._sim: dict[str, Any] = {"mass_kg": 10.0, "rider_profile": "sine"}
+        self._safe_cause: str | None = None
+        self._events: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fake-loop", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        dt = 1.0 / self._config["sample_hz"]
+        k = 0
+        t0 = time.perf_counter()
+        while not self._stop.is_set():
+            due = int((time.perf_counter() - t0) / dt)
+            while k < due:
+                t = k * dt
+                safe = self._safe_cause is not None
+                th = 0.0 if safe else 0.3 * math.sin(2 * math.pi * 0.5 * t)
+                tr = 1.5 * math.cos(2 * math.pi * 0.5 * t)
+                ta = 0.0 if safe else 0.8 * tr
+                self.telemetry.append(
+                    (t, th, th * 1.01, tr, tr * 0.97, ta, ta, 0.05 * math.sin(t), 0.05 * math.cos(t), 1.0 if safe else 0.0)
+                )
+                k += 1
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+
+    def config_snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return dict(self._config)
+
+    def sim_snapshot(self) -> dict[str, Any] | None:
+        with self._lock:
+            return dict(self._sim)
+
+    def status_snapshot(self) -> dict[str, Any]:
+        return {
+            "backend": "sim",
+            "timing": {"loop_hz": 1000.0, "overruns": 0},
+            "safe_state": {"active": self._safe_cause is not None, "cause": self._safe_cause},
+            "events": list(self._events),
+        }
+
+    def request_config_change(self, changes: dict[str, Any], force: bool = False) -> dict[str, Any]:
+        with self._lock:
+            new = {**self._config, **changes}
+            cfg = replace(
+                AssistConfig(omega_c_hz=float(new["omega_c_hz"]), mode=new["assist_mode"]).with_spring(new["spring"]),
+                proportional_gain=float(new["proportional_gain"]),
+            )
+            report = stability(cfg)["discrete"]
+            if not report.stable and not force:
+                raise FakeChangeRefused(
+                    409,
+                    {
+                        "message": "change refused: closed loop would be unstable",
+                        "least_stable_pole": list(report.least_stable),
+                    },
+                )
+            self._config = new
+            self._events.append({"t": time.time(), "event": f"config {changes}"})
+            return dict(new)
+
+    def request_sim_change(self, changes: dict[str, Any]) -> dict[str, Any]:
+        with self._lock:
+            self._sim.update(changes)
+            return dict(self._sim)
+
+    def estop(self, cause: str = "estop") -> None:
+        self._safe_cause = cause
+        self._events.append({"t": time.time(), "event": f"estop {cause}"})
+
+    def reset(self) -> None:
+        self._safe_cause = None
+        self._events.append({"t": time.time(), "event": "reset"})
