@@ -130,9 +130,9 @@ def block_specs(config: AssistConfig) -> dict[str, list[SectionSpec]]:
         # Q·P_H·θ_H
         "q_ph_theta": q.sections((bar.inertia_kgm2, bar.viscous_nms_per_rad, k)),
         # Q·(k/P_M)·k·θ_H
-        "q_motor_theta": [motor_section(p, gain=k), *q.sections()],
+        "q_motor_theta": [*q.sections(), motor_section(p, gain=k)],
         # Q·(k/P_M)·T_M
-        "q_motor_torque": [motor_section(p), *q.sections()],
+        "q_motor_torque": [*q.sections(), motor_section(p)],
         # Q·G_R⁻¹·θ_H
         "q_ideal_theta": q.sections((ideal.inertia_kgm2, ideal.viscous_nms_per_rad, 0.0)),
         # Q·T_M
@@ -230,6 +230,17 @@ class AssistController:
             for name, block in self._blocks.items():
                 block.retune(specs[name])
         self._config = config
+
+    def settle(self, theta_h_rad: float, motor_torque_nm: float = 0.0) -> None:
+        """Put every block at rest for a handlebar held at θ_H (rad) under a constant T_M (N·m).
+
+        Call at start and after `reset`: from zero states a handlebar that is not at 0 rad
+        would look like a step of θ_H and kick T̂_H by about k·θ_H.
+        """
+        if self._pending:
+            raise RuntimeError("settle() between compute() and commit()")
+        for name, block in self._blocks.items():
+            block.steady_state(theta_h_rad if BLOCK_INPUT[name] == _THETA else motor_torque_nm)
 
     def reset(self) -> None:
         """Zero every state (after a non-finite value, before a new run)."""

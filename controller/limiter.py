@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 TORQUE_LIMIT_CEILING_NM = 20.0
 """No configuration may allow more than this, N·m (the drive's rating referred to the handlebar)."""
+SAFE_RAMP_MAX_S = 0.05
+"""The safe-state ramp to 0 N·m may never take longer than this, s."""
 
 
 @dataclass(frozen=True)
@@ -38,8 +40,8 @@ class LimiterConfig:
             raise ValueError(f"max_abs_nm must be within (0, {TORQUE_LIMIT_CEILING_NM}] N·m, got {self.max_abs_nm!r}")
         if not (math.isfinite(self.max_slew_nm_per_s) and self.max_slew_nm_per_s > 0.0):
             raise ValueError(f"max_slew_nm_per_s must be finite and > 0 N·m/s, got {self.max_slew_nm_per_s!r}")
-        if not (math.isfinite(self.safe_ramp_s) and 0.0 < self.safe_ramp_s <= 1.0):
-            raise ValueError(f"safe_ramp_s must be within (0, 1] s, got {self.safe_ramp_s!r}")
+        if not (math.isfinite(self.safe_ramp_s) and 0.0 < self.safe_ramp_s <= SAFE_RAMP_MAX_S):
+            raise ValueError(f"safe_ramp_s must be within (0, {SAFE_RAMP_MAX_S}] s, got {self.safe_ramp_s!r}")
 
     @property
     def safe_ramp_rate_nm_per_s(self) -> float:
@@ -105,7 +107,7 @@ class TorqueLimiter:
         nonfinite = not math.isfinite(command_nm)
         if safe or nonfinite:
             step = cfg.safe_ramp_rate_nm_per_s * dt_s
-            applied = 0.0 if abs(last) <= step else last - math.copysign(step, last)
+            applied = 0.0 if abs(last) <= step + 1e-9 else last - math.copysign(step, last)
             saturated = False
         else:
             step = cfg.max_slew_nm_per_s * dt_s

@@ -19,6 +19,7 @@ Every entry is recorded as an `Event` {t, kind, cause, detail}.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -85,10 +86,11 @@ class Event:
 
 
 class EventLog:
-    """Bounded log of events; `append` is safe from any thread (deque append is atomic)."""
+    """Bounded log of events; `append` and `recent` are safe from any thread."""
 
     def __init__(self, capacity: int = 256) -> None:
         self._events: deque[Event] = deque(maxlen=capacity)
+        self._lock = threading.Lock()  # held only for the append itself, never across I/O
         self.total = 0
         self._listeners: list[Callable[[Event], None]] = []
 
@@ -97,8 +99,9 @@ class EventLog:
         self._listeners.append(listener)
 
     def append(self, event: Event) -> None:
-        self._events.append(event)
-        self.total += 1
+        with self._lock:
+            self._events.append(event)
+            self.total += 1
         for listener in self._listeners:
             listener(event)
 

@@ -71,6 +71,15 @@ class SectionSpec:
         st = np.asarray(s, dtype=complex) / self.omega_rad_s
         return (self.b2 * st**2 + self.b1 * st + self.b0) / (st**2 + self.damping * st + 1.0)
 
+    def taylor(self) -> tuple[float, float, float]:
+        """(h0, h1, h2) of H(s) = h0 + h1·s + h2·s² + …, the section's low-frequency series."""
+        w, a = self.omega_rad_s, self.damping
+        return (
+            self.b0,
+            (self.b1 - a * self.b0) / w,
+            (self.b2 - a * self.b1 + (a * a - 1.0) * self.b0) / (w * w),
+        )
+
     @property
     def strictly_proper(self) -> bool:
         return self.b2 == 0.0
@@ -82,7 +91,7 @@ class DiscreteSection:
     `output(u)` gives y(k) = C·ξ(k) + D·u(k) without touching the state;
     `update(u)` advances ξ(k) → ξ(k+1). The discrete state ξ relates to the continuous
     one x by x = (I − ½·T·A)⁻¹(ξ + ½·T·B·u) for the bilinear method and x = ξ for ZOH;
-    `retune` uses that to carry the physical state (z, ż) over to new coefficients.
+    `SectionCascade.retune` uses that to place the state for new coefficients.
     """
 
     __slots__ = ("spec", "dt_s", "method", "prewarp", "a11", "a12", "a21", "a22", "b1", "b2", "c1", "c2", "d", "x1", "x2", "last_input")
@@ -146,12 +155,32 @@ class DiscreteSection:
         xi = ima @ np.array([x1, x2]) - 0.5 * dt * B[:, 0] * u
         self.x1, self.x2 = float(xi[0]), float(xi[1])
 
-    def retune(self, spec: SectionSpec) -> None:
-        """Switch to new coefficients keeping the section's internal z and ż continuous."""
-        z, zdot_scaled = self._continuous_state(self.last_input)
-        zdot = zdot_scaled * self.spec.omega_rad_s
+    def input_derivatives(self) -> tuple[float, float, float]:
+        """(u, u̇, ü) of the input now, read off the state assuming quasi-static tracking.
+
+        For slowly varying input, z = u − (a/ω)·u̇ + ((a²−1)/ω²)·ü and ż = u̇ − (a/ω)·ü (the
+        series of 1/(s̃² + a·s̃ + 1)); the input now is the last one plus u̇·T.
+        """
+        spec = self.spec
+        u_prev = self.last_input
+        z, zdot_scaled = self._continuous_state(u_prev)
+        zdot = zdot_scaled * spec.omega_rad_s
+        w, a, T = spec.omega_rad_s, spec.damping, self.dt_s
+        m11, m12 = 1.0, -a / w
+        m21, m22 = T - a / w, (a * a - 1.0) / (w * w)
+        det = m11 * m22 - m12 * m21
+        u_dot = (zdot * m22 - m12 * (z - u_prev)) / det
+        u_ddot = (m11 * (z - u_prev) - m21 * zdot) / det
+        return u_prev + u_dot * T, u_dot, u_ddot
+
+    def set_quasi_steady(self, spec: SectionSpec, u: float, u_dot: float, u_ddot: float) -> None:
+        """Adopt `spec` with the state it has when tracking an input with these derivatives."""
         self._set_spec(spec)
-        self._set_continuous_state(z, zdot / spec.omega_rad_s, self.last_input)
+        w, a = spec.omega_rad_s, spec.damping
+        z = u - (a / w) * u_dot + ((a * a - 1.0) / (w * w)) * u_ddot
+        zdot = u_dot - (a / w) * u_ddot
+        self._set_continuous_state(z, zdot / w, u)
+        self.last_input = u
 
     def reset(self) -> None:
         self.x1 = self.x2 = self.last_input = 0.0
@@ -227,11 +256,25 @@ class SectionCascade:
         return u
 
     def retune(self, specs: Sequence[SectionSpec]) -> None:
-        """New coefficients with the same structure, bumplessly (see `DiscreteSection.retune`)."""
+        """New coefficients with the same structure, without a transient of the switch's making.
+
+        Keeping each section's (z, ż) would not do: a biproper section's output contains z̈,
+        which for the same state differs between tunings by ω²·(lag difference), a kick of
+        several N·m, and a changed gain leaves every downstream state scaled for the old one.
+        Instead the input's local derivatives (u, u̇, ü) are read off the first section, and
+        each new section is put where it would be tracking that input quasi-statically,
+        passing (y, ẏ, ÿ) from its Taylor coefficients on to the next. What is lost is only
+        free ringing the old filter still carried (e.g. of the lightly damped motor model).
+        """
         if len(specs) != len(self.sections):
             raise ValueError("retune must keep the number of sections")
+        if list(specs) == self.specs:
+            return
+        u, u_dot, u_ddot = self.sections[0].input_derivatives()
         for section, spec in zip(self.sections, specs):
-            section.retune(spec)
+            section.set_quasi_steady(spec, u, u_dot, u_ddot)
+            h0, h1, h2 = spec.taylor()
+            u, u_dot, u_ddot = h0 * u + h1 * u_dot + h2 * u_ddot, h0 * u_dot + h1 * u_ddot, h0 * u_ddot
 
     def reset(self) -> None:
         for section in self.sections:

@@ -12,7 +12,7 @@ from typing import Any, Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from controller.limiter import TORQUE_LIMIT_CEILING_NM
+from controller.limiter import SAFE_RAMP_MAX_S, TORQUE_LIMIT_CEILING_NM
 
 
 class Settings(BaseSettings):
@@ -36,7 +36,7 @@ class Settings(BaseSettings):
     watchdog_s: float | None = Field(0.1, gt=0.0, description="A gap between loop ticks longer than this → safe state, s; None = off.")
     torque_limit_nm: float = Field(5.0, gt=0.0, le=TORQUE_LIMIT_CEILING_NM, description="Initial |T_M| limit, N·m.")
     torque_slew_nm_per_s: float = Field(200.0, gt=0.0, le=1e5, description="Initial T_M slew-rate limit, N·m/s.")
-    safe_ramp_s: float = Field(0.05, gt=0.0, le=1.0, description="In the safe state T_M reaches 0 within this time, s.")
+    safe_ramp_s: float = Field(0.05, gt=0.0, le=SAFE_RAMP_MAX_S, description="In the safe state T_M reaches 0 within this time, s.")
     omega_c_hz: float = Field(8.0, ge=0.5, le=200.0, description="Initial Q-filter cut-off, Hz.")
     spring: Literal["A", "B"] = Field("B", description="Spring set the controller's model assumes.")
     assist_mode: Literal["off", "proportional", "proportional_estimated", "dob"] = Field("dob", description="Initial assist law.")

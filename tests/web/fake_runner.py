@@ -81,8 +81,10 @@ class FakeRunner:
     def status_snapshot(self) -> dict[str, Any]:
         return {
             "backend": "sim",
-            "timing": {"loop_hz": 1000.0, "overruns": 0},
-            "safe_state": {"active": self._safe_cause is not None, "cause": self._safe_cause},
+            "sample_hz": self._config["sample_hz"],
+            "overruns": 0,
+            "timing": {"recent": {"rate_hz": 1000.0, "overruns": 0}},
+            "safety": {"safe_state": self._safe_cause is not None, "cause": self._safe_cause, "detail": ""},
             "events": list(self._events),
         }
 
@@ -103,7 +105,7 @@ class FakeRunner:
                     },
                 )
             self._config = new
-            self._events.append({"t": time.time(), "event": f"config {changes}"})
+            self._events.append({"t": time.time(), "kind": "config_changed", "cause": "request", "detail": str(changes)})
             return dict(new)
 
     def request_sim_change(self, changes: dict[str, Any]) -> dict[str, Any]:
@@ -111,10 +113,12 @@ class FakeRunner:
             self._sim.update(changes)
             return dict(self._sim)
 
-    def estop(self, cause: str = "estop") -> None:
+    def estop(self, cause: str = "estop") -> dict[str, Any]:
         self._safe_cause = cause
-        self._events.append({"t": time.time(), "event": f"estop {cause}"})
+        self._events.append({"t": time.time(), "kind": "safe_state", "cause": "estop", "detail": cause})
+        return self.status_snapshot()["safety"]
 
-    def reset(self) -> None:
+    def reset(self, who: str = "operator") -> dict[str, Any]:
         self._safe_cause = None
-        self._events.append({"t": time.time(), "event": "reset"})
+        self._events.append({"t": time.time(), "kind": "reset", "cause": who, "detail": ""})
+        return self.status_snapshot()["safety"]

@@ -1,0 +1,125 @@
+"""The `powersteer` command: `serve` (REST + loop + live view), `reproduce …`, `emulator …`.
+
+    powersteer serve                                  simulated demo on http://127.0.0.1:8000
+    powersteer serve --backend can --can-interface socketcan --can-channel can0 --can-bitrate 500000
+    powersteer serve --host 0.0.0.0                   prints a generated token (writes need it)
+    powersteer reproduce …                            see server/reproduce.py
+    powersteer emulator …                             see hwio/emulator.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+
+def _add_serve(sub: Any) -> None:
+    p = sub.add_parser("serve", help="run the control loop, the REST API and the live view")
+    p.add_argument("--backend", choices=("sim", "can"), default=None, help="hardware backend (default sim)")
+    p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, virtual, pcan")
+    p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0")
+    p.add_argument("--can-bitrate", type=int, default=None, help="CAN bitrate, bit/s")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; off loopback a token is mandatory)")
+    p.add_argument("--port", type=int, default=None, help="REST port (default 8000)")
+    p.add_argument("--viser-port", type=int, default=None, help="live-view port (default 8080; 0 = no view)")
+    p.add_argument("--token", default=None, help="bearer token for writes")
+    p.add_argument("--data-dir", type=Path, default=None, help="directory for recordings")
+    p.add_argument("--sample-hz", type=float, default=None, help="controller rate, Hz (default 1000)")
+    p.add_argument("--free-run", action="store_true", default=None, help="sim only: run as fast as possible")
+    p.add_argument("--heartbeat-timeout", type=float, default=None, dest="heartbeat_timeout_s",
+                   help="require a client heartbeat (POST /api/heartbeat) at least this often, s")
+    p.add_argument("--log-level", default="info", help="uvicorn log level")
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Build the settings from the environment and the options, and run uvicorn."""
+    import uvicorn
+
+    from server.main import create_app
+    from server.settings import Settings
+
+    overrides = {
+        key: value
+        for key, value in {
+            "backend": args.backend,
+            "can_interface": args.can_interface,
+            "can_channel": args.can_channel,
+            "can_bitrate": args.can_bitrate,
+            "host": args.host,
+            "port": args.port,
+            "viser_port": args.viser_port,
+            "token": args.token,
+            "data_dir": args.data_dir,
+            "sample_hz": args.sample_hz,
+            "free_run": args.free_run,
+            "heartbeat_timeout_s": args.heartbeat_timeout_s,
+        }.items()
+        if value is not None
+    }
+    if overrides.get("viser_port") == 0:
+        overrides["viser_port"] = None
+    settings = Settings(**overrides)
+    app = create_app(settings)
+    settings = app.state.settings
+    print(f"powersteer: {settings.backend} backend, REST on http://{settings.host}:{settings.port} (docs at /docs)",
+          file=sys.stderr, flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level)
+    return 0
+
+
+def _emulator_main() -> Any | None:
+    if importlib.util.find_spec("hwio.emulator") is None:
+        return None
+    return getattr(importlib.import_module("hwio.emulator"), "main", None)
+
+
+def build_parser(with_reproduce: bool = False) -> argparse.ArgumentParser:
+    """The parser; `with_reproduce` imports server.reproduce for its real sub-parser (heavy: plotting)."""
+    parser = argparse.ArgumentParser(prog="powersteer", description="Power-steering assist for a toddler-carrying e-bike")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_serve(sub)
+    reproduce = None
+    if with_reproduce:
+        try:
+            from server import reproduce  # the lead's module; tolerated absent
+        except ImportError:
+            reproduce = None
+    if reproduce is not None:
+        reproduce.add_parser(sub)
+    else:
+        sub.add_parser("reproduce", help="regenerate the paper's figures (see `powersteer reproduce --help`)", add_help=False)
+    emu = sub.add_parser("emulator", help="run the CAN bike emulator (arguments passed to hwio.emulator)", add_help=False)
+    emu.add_argument("emulator_args", nargs=argparse.REMAINDER)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "emulator":  # everything after is the emulator's own command line
+        emulator_main = _emulator_main()
+        if emulator_main is None:
+            print("powersteer: hwio.emulator is not available", file=sys.stderr)
+            return 2
+        result = emulator_main(argv[1:])
+        return int(result or 0)
+    parser = build_parser(with_reproduce=bool(argv) and argv[0] == "reproduce")
+    args = parser.parse_args(argv)
+    if args.command == "serve":
+        return serve(args)
+    if args.command == "reproduce":
+        try:
+            from server import reproduce
+        except ImportError:
+            print("powersteer: server.reproduce is not available", file=sys.stderr)
+            return 2
+        return int(reproduce.run(args) or 0)
+    parser.error(f"unknown command {args.command!r}")
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,116 @@
+"""Start and stop the loop thread (and the optional live view) with the FastAPI app.
+
+The backend is opened from the settings (`hwio.registry.open_backend`), the `LoopRunner`
+started, then — if `web/view.py` exists and settings.viser_port is set — the live view via
+`web.view.start_view(runner, settings)` (an object with `.stop()`). Shutdown runs in reverse:
+view, loop (torque ramped to 0), backend.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import logging
+from contextlib import asynccontextmanager
+from typing import Any, AsyncIterator, Callable
+
+from fastapi import FastAPI
+
+from controller.assist import AssistConfig, AssistMode
+from controller.limiter import LimiterConfig
+from controller.params import default_params
+from hwio.base import BikeIO
+from hwio.registry import open_backend
+from server.runner import LoopRunner
+from server.settings import Settings
+
+log = logging.getLogger("powersteer")
+
+BackendFactory = Callable[[Settings], BikeIO]
+
+DEMO_SIM_MASS_KG = 10.0
+"""The simulated demo carries the paper's 10 kg front-seat load (what the controller's model assumes)."""
+
+
+def open_backend_from_settings(settings: Settings) -> BikeIO:
+    """The backend named by settings.backend, with its options."""
+    if settings.backend == "sim":
+        options: dict[str, Any] = {"mass_kg": DEMO_SIM_MASS_KG, "spring": settings.spring, "sample_hz": settings.sample_hz}
+        options.update(settings.backend_options)
+        return open_backend("sim", **options)
+    options = {
+        "interface": settings.can_interface,
+        "channel": settings.can_channel,
+        "bitrate": settings.can_bitrate,
+    }
+    options.update(settings.backend_options)
+    return open_backend("can", **options)
+
+
+def build_runner(settings: Settings, backend: BikeIO) -> LoopRunner:
+    """A runner with the controller, limits and safety settings of `settings`."""
+    config = AssistConfig(
+        plant=default_params(settings.spring),
+        omega_c_hz=settings.omega_c_hz,
+        mode=AssistMode(settings.assist_mode),
+        proportional_gain=settings.proportional_gain,
+        sample_hz=settings.sample_hz,
+    )
+    limits = LimiterConfig(
+        max_abs_nm=settings.torque_limit_nm,
+        max_slew_nm_per_s=settings.torque_slew_nm_per_s,
+        safe_ramp_s=settings.safe_ramp_s,
+    )
+    return LoopRunner(
+        backend,
+        config,
+        limits,
+        backend_name=settings.backend if getattr(backend, "name", None) in (None, settings.backend) else backend.name,
+        free_run=settings.free_run,
+        watchdog_s=settings.watchdog_s,
+        heartbeat_timeout_s=settings.heartbeat_timeout_s,
+        telemetry_capacity=settings.telemetry_capacity,
+        start_in_safe_state=settings.start_in_safe_state,
+    )
+
+
+def start_view(runner: LoopRunner, settings: Settings) -> Any | None:
+    """web.view.start_view(runner, settings) if the module exists and a viser port is set; else None."""
+    if not settings.viser_port:
+        return None
+    if importlib.util.find_spec("web.view") is None:
+        return None
+    module = importlib.import_module("web.view")
+    starter = getattr(module, "start_view", None)
+    if starter is None:
+        return None
+    try:
+        return starter(runner, settings)
+    except Exception:  # noqa: BLE001 - the loop must run even if the view cannot start
+        log.exception("live view failed to start; continuing without it")
+        return None
+
+
+def make_lifespan(settings: Settings, backend_factory: BackendFactory | None = None) -> Callable[[FastAPI], Any]:
+    """The app's lifespan: open backend → start runner → start view; reverse on shutdown."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        backend = (backend_factory or open_backend_from_settings)(settings)
+        runner = build_runner(settings, backend)
+        runner.start()
+        app.state.runner = runner
+        view = start_view(runner, settings)
+        app.state.view = view
+        try:
+            yield
+        finally:
+            if view is not None:
+                try:
+                    view.stop()
+                except Exception:  # noqa: BLE001
+                    log.exception("live view failed to stop")
+            runner.stop()
+            app.state.runner = None
+
+    return lifespan

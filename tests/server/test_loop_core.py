@@ -1,0 +1,159 @@
+"""The pure tick logic and the latched safe-state machine (no threads)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+from controller.assist import AssistConfig, AssistOutput
+from controller.limiter import LimiterConfig
+from controller.loop import LoopCore, SafeCause, TickInputs
+from hwio.base import Health, SensorSample
+from hwio.sim import SimBike
+
+DT = 1e-3
+
+
+def _sample(t: float = 0.0, health: Health = Health.OK, theta: float = 0.01, detail: str = "") -> SensorSample:
+    return SensorSample(t_s=t, theta_h_rad=theta, theta_m_rad=theta, rider_torque_nm=0.5, health=health, detail=detail)
+
+
+def _inputs(**kw: Any) -> TickInputs:
+    base: dict[str, Any] = {"wall_t": 1.0, "dt_s": DT}
+    base.update(kw)
+    return TickInputs(**base)
+
+
+def _core(**kw: Any) -> LoopCore:
+    return LoopCore(AssistConfig(), LimiterConfig(max_abs_nm=5.0, max_slew_nm_per_s=1000.0, safe_ramp_s=0.05), **kw)
+
+
+def _force_law(core: LoopCore, value: float) -> None:
+    """Make the law return `value` (huge / NaN / inf) while the estimator state stays real."""
+    real = core.controller.compute
+
+    def compute(theta: float, tau: float = 0.0) -> AssistOutput:
+        out = real(theta, tau)
+        return AssistOutput(motor_torque_cmd_nm=value, rider_torque_est_nm=out.rider_torque_est_nm)
+
+    core.controller.compute = compute  # type: ignore[method-assign]
+
+
+@pytest.mark.parametrize("value", [1e12, -1e300, math.inf, -math.inf, math.nan])
+def test_limit_never_exceeded_with_a_crazy_law(value: float) -> None:
+    core = _core()
+    _force_law(core, value)
+    previous = 0.0
+    for k in range(200):
+        result = core.tick(_sample(k * DT), _inputs())
+        assert math.isfinite(result.applied_nm)
+        assert abs(result.applied_nm) <= 5.0
+        assert abs(result.applied_nm - previous) <= max(1000.0, 5.0 / 0.05) * DT + 1e-9
+        previous = result.applied_nm
+    if not math.isfinite(value):
+        assert core.safety.latched and core.safety.cause is SafeCause.NONFINITE
+        assert result.applied_nm == 0.0
+    else:
+        assert not core.safety.latched
+        assert abs(result.applied_nm) == pytest.approx(5.0)
+
+
+def test_nonfinite_controller_state_resets_controller() -> None:
+    core = _core()
+    core.tick(_sample(0.0), _inputs())
+    # poison one section's state
+    block = next(iter(core.controller.blocks.values()))
+    block.sections[0].x1 = math.nan
+    for k in range(3):
+        core.tick(_sample((k + 1) * DT), _inputs())
+    assert core.safety.latched and core.safety.cause is SafeCause.NONFINITE
+    assert core.controller.state_is_finite()
+    assert core.nonfinite_resets >= 1
+
+
+@pytest.mark.parametrize(
+    ("health", "cause"),
+    [
+        (Health.STALE, SafeCause.STALE),
+        (Health.IMPLAUSIBLE, SafeCause.IMPLAUSIBLE),
+        (Health.HW_FAULT, SafeCause.HW_FAULT),
+        (Health.BUS_ERROR, SafeCause.BUS_ERROR),
+        (Health.STALE | Health.HW_FAULT, SafeCause.HW_FAULT),
+    ],
+)
+def test_unusable_sample_latches_until_reset(health: Health, cause: SafeCause) -> None:
+    core = _core()
+    for k in range(50):
+        core.tick(_sample(k * DT), _inputs())
+    result = core.tick(_sample(0.05, health, detail="frames stopped"), _inputs())
+    assert result.safe and core.safety.cause is cause
+    events = core.events.recent()
+    assert events[-1].kind == "safe_state_entered" and events[-1].cause == cause.value
+    assert events[-1].detail == "frames stopped"
+    # the condition clears: still latched
+    for k in range(10):
+        assert core.tick(_sample(0.06 + k * DT), _inputs()).safe
+    core.request_reset("test")
+    result = core.tick(_sample(0.1), _inputs())
+    assert not result.safe
+    assert core.events.recent()[-1].kind == "safe_state_reset"
+
+
+def test_reset_while_cause_persists_reenters_same_tick() -> None:
+    core = _core()
+    core.tick(_sample(0.0, Health.STALE), _inputs())
+    core.request_reset("test")
+    result = core.tick(_sample(DT, Health.STALE), _inputs())
+    assert result.safe
+    assert result.applied_nm == 0.0
+    assert core.safety.entries["stale"] == 2
+
+
+def test_estop_ramps_to_zero_within_ramp_time_and_estimator_keeps_running() -> None:
+    bike = SimBike(mass_kg=10.0)
+    core = LoopCore(AssistConfig(), LimiterConfig(max_abs_nm=5.0, max_slew_nm_per_s=200.0, safe_ramp_s=0.05))
+    for _ in range(1500):
+        s = bike.read()
+        bike.write(core.tick(s, _inputs()).applied_nm)
+    assert abs(core.limiter.last_applied_nm) > 0.1  # the assist is working
+    core.estop("test")
+    estimates = []
+    for k in range(60):
+        s = bike.read()
+        r = core.tick(s, _inputs())
+        bike.write(r.applied_nm)
+        estimates.append(r.row[4])
+        if k >= 50:
+            assert r.applied_nm == 0.0
+    assert all(math.isfinite(e) for e in estimates)
+    assert len(set(estimates)) > 10  # T̂_H still computed in the safe state
+    assert core.events.recent()[-1].cause == "estop"
+
+
+def test_heartbeat_lapse_and_watchdog() -> None:
+    core = _core(heartbeat_timeout_s=0.5, watchdog_s=0.05)
+    assert not core.tick(_sample(), _inputs(heartbeat_age_s=0.4, gap_s=0.001)).safe
+    assert core.tick(_sample(), _inputs(heartbeat_age_s=0.6, gap_s=0.001)).safe
+    assert core.safety.cause is SafeCause.HEARTBEAT
+    core.request_reset("test")
+    assert not core.tick(_sample(), _inputs(heartbeat_age_s=0.0, gap_s=0.001)).safe
+    assert core.tick(_sample(), _inputs(heartbeat_age_s=0.0, gap_s=0.2)).safe
+    assert core.safety.cause is SafeCause.WATCHDOG
+
+
+def test_backend_exception_is_a_fault() -> None:
+    core = _core()
+    result = core.tick(None, _inputs(error="read() raised OSError"))
+    assert result.safe and core.safety.cause is SafeCause.BACKEND_ERROR
+    assert len(result.row) == 10
+
+
+def test_second_cause_recorded_once() -> None:
+    core = _core()
+    core.estop("first")
+    for _ in range(5):
+        core.tick(_sample(health=Health.STALE), _inputs())
+    kinds = [(e.kind, e.cause) for e in core.events.recent()]
+    assert kinds == [("safe_state_entered", "estop"), ("safe_state_cause", "stale")]

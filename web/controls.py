@@ -1,0 +1,269 @@
+"""The per-client tuning panel of the live view: config mirror, apply, e-stop, token gate.
+
+Each browser tab gets its own panel (viser `client.gui`), so a token entered in one tab
+unlocks writes in that tab only. The controls mirror the runner's config: a value the user
+has not touched follows the runner (a PATCH over REST shows up within a display frame); a
+value the user edited stays as a pending edit, marked as such, until Apply sends the edits
+through `runner.request_config_change` / `request_sim_change` (the same guarded path as
+REST) or Revert drops them. Number fields are never applied per keystroke: typing "25"
+passes through "2", and each intermediate value would be a real change of the loop.
+
+E-stop and reset are writes too and follow the same token rule as POST /api/estop.
+The stability guard's refusal (`ChangeRefused.detail`) is shown in the panel verbatim.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import viser
+
+ASSIST_MODES: tuple[str, ...] = ("off", "proportional", "proportional_estimated", "dob")
+SPRINGS: tuple[str, ...] = ("A", "B")
+try:  # the simulated rider's profiles; "recorded" needs a CSV path, so it is REST-only
+    from hwio.rider import PROFILES as _RIDER_PROFILES
+
+    DEFAULT_RIDER_PROFILES: tuple[str, ...] = tuple(p for p in _RIDER_PROFILES if p != "recorded")
+except ImportError:  # pragma: no cover - hwio is part of the same package
+    DEFAULT_RIDER_PROFILES = ("hold", "alternating_30deg", "sine", "chirp", "step")
+
+
+class RunnerLike(Protocol):
+    """The part of `server.runner.LoopRunner` the view uses."""
+
+    def config_snapshot(self) -> dict[str, Any]: ...
+    def sim_snapshot(self) -> dict[str, Any] | None: ...
+    def status_snapshot(self) -> dict[str, Any]: ...
+    def request_config_change(self, changes: dict[str, Any], force: bool = False) -> dict[str, Any]: ...
+    def request_sim_change(self, changes: dict[str, Any]) -> dict[str, Any]: ...
+    def estop(self, cause: str) -> Any: ...
+    def reset(self, who: str = ...) -> Any: ...
+
+
+def describe_refusal(exc: BaseException) -> str:
+    """Human-readable text of a refused change (`ChangeRefused.detail` or the exception)."""
+    detail = getattr(exc, "detail", None)
+    code = getattr(exc, "status_code", None)
+    if detail is None:
+        text = str(exc) or type(exc).__name__
+    elif isinstance(detail, str):
+        text = detail
+    elif isinstance(detail, dict):
+        parts = [str(detail.get(k)) for k in ("message", "detail", "reason", "error") if detail.get(k)]
+        rest = {k: v for k, v in detail.items() if k not in ("message", "detail", "reason", "error")}
+        if rest:
+            parts.append(json.dumps(rest, default=str))
+        text = " — ".join(parts) if parts else json.dumps(detail, default=str)
+    else:
+        text = json.dumps(detail, default=str)
+    return f"{code}: {text}" if code else text
+
+
+@dataclass
+class _Field:
+    """One mirrored setting: its GUI handle, where it lives and the value last mirrored."""
+
+    key: str
+    source: str  # "config" or "sim"
+    handle: Any
+    shown: Any = None
+
+    def edited(self) -> bool:
+        return not _same(self.handle.value, self.shown)
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-9)
+    return a == b
+
+
+class ClientControls:
+    """The panel of one client. Thread-safe `refresh` is called by the view's thread."""
+
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        runner: RunnerLike,
+        token_required: bool,
+        token_ok: Callable[[str | None], bool],
+        order: float = 1.0,
+    ) -> None:
+        self._client = client
+        self._runner = runner
+        self._token_ok = token_ok
+        self._lock = threading.Lock()
+        gui = client.gui
+        config = runner.config_snapshot()
+        sim = runner.sim_snapshot()
+        self.estop_button = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP, order=order - 0.5)
+        self.estop_button.on_click(self._on_estop)
+        with gui.add_folder("Tuning", order=order):
+            self.token = gui.add_text("token", "", hint="Bearer token; writes stay disabled until it matches", visible=token_required)
+            self.lock_note = gui.add_markdown("", visible=token_required)
+            self.omega_c = gui.add_number("ω_c (Hz)", float(config.get("omega_c_hz", 8.0)), min=0.5, max=200.0, step=0.1)
+            self.spring = gui.add_dropdown("spring", SPRINGS, initial_value=str(config.get("spring", "B")) if config.get("spring") in SPRINGS else "B")
+            mode = str(config.get("assist_mode", "dob"))
+            self.mode = gui.add_dropdown("mode", ASSIST_MODES, initial_value=mode if mode in ASSIST_MODES else "dob")
+            self.gain = gui.add_number("gain K_p", float(config.get("proportional_gain", 1.0)), min=0.0, max=20.0, step=0.05)
+            self.fields: list[_Field] = [
+                _Field("omega_c_hz", "config", self.omega_c, self.omega_c.value),
+                _Field("spring", "config", self.spring, self.spring.value),
+                _Field("assist_mode", "config", self.mode, self.mode.value),
+                _Field("proportional_gain", "config", self.gain, self.gain.value),
+            ]
+            self.mass: Any = None
+            self.profile: Any = None
+            if sim is not None:
+                self.mass = gui.add_number("sim mass (kg)", float(sim.get("mass_kg", 10.0)), min=0.0, max=40.0, step=0.5)
+                profiles = _profiles(sim)
+                current = str(sim.get("rider_profile", profiles[0]))
+                if current not in profiles:
+                    profiles = (current, *profiles)
+                self.profile = gui.add_dropdown("rider profile", profiles, initial_value=current)
+                self.fields += [
+                    _Field("mass_kg", "sim", self.mass, self.mass.value),
+                    _Field("rider_profile", "sim", self.profile, self.profile.value),
+                ]
+            self.pending_note = gui.add_markdown("")
+            self.apply_button = gui.add_button("Apply", color="green", icon=viser.Icon.CHECK)
+            self.revert_button = gui.add_button("Revert", icon=viser.Icon.ARROW_BACK_UP)
+            self.reset_button = gui.add_button("Reset (leave safe state)", icon=viser.Icon.REFRESH)
+            self.message = gui.add_markdown("")
+        self.apply_button.on_click(self._on_apply)
+        self.revert_button.on_click(self._on_revert)
+        self.reset_button.on_click(self._on_reset)
+        self.token.on_update(lambda _e: self._update_lock())
+        self._writes_ok = False
+        self._update_lock()
+
+    # --- access ---------------------------------------------------------------------------
+
+    @property
+    def writes_ok(self) -> bool:
+        """True when this client may change the loop (token matches or none required)."""
+        return self._writes_ok
+
+    def _update_lock(self) -> None:
+        token = self.token.value or None
+        ok = self._token_ok(token)
+        self._writes_ok = ok
+        for f in self.fields:
+            f.handle.disabled = not ok
+        for b in (self.estop_button, self.apply_button, self.revert_button, self.reset_button):
+            b.disabled = not ok
+        if self.token.visible:
+            self.lock_note.content = "writes enabled" if ok else "*locked: enter the token to enable changes*"
+
+    # --- mirroring ------------------------------------------------------------------------
+
+    def refresh(self, config: dict[str, Any], sim: dict[str, Any] | None) -> None:
+        """Mirror the runner's values into untouched controls (display thread)."""
+        with self._lock:
+            pending = []
+            for f in self.fields:
+                src = config if f.source == "config" else (sim or {})
+                if f.key not in src:
+                    continue
+                value = _coerce(f.handle.value, src[f.key])
+                if f.edited():
+                    pending.append(f.key)
+                    f.shown = value  # keep the edit; remember what the runner has now
+                    continue
+                if not _same(value, f.shown):
+                    options = getattr(f.handle, "options", None)
+                    if options is not None and value not in options:
+                        f.handle.options = (*options, value)
+                    f.shown = value
+                    f.handle.value = value
+            note = ("*pending:* " + ", ".join(pending) + " — press Apply") if pending else ""
+            if self.pending_note.content != note:
+                self.pending_note.content = note
+
+    # --- actions --------------------------------------------------------------------------
+
+    def _on_apply(self, _event: Any) -> None:
+        if not self._writes_ok:
+            self.message.content = "**Refused:** token required"
+            return
+        with self._lock:
+            config_changes = {f.key: f.handle.value for f in self.fields if f.source == "config" and f.edited()}
+            sim_changes = {f.key: f.handle.value for f in self.fields if f.source == "sim" and f.edited()}
+        if not config_changes and not sim_changes:
+            self.message.content = "nothing to apply"
+            return
+        try:
+            if sim_changes:
+                self._runner.request_sim_change(sim_changes)
+            if config_changes:
+                self._runner.request_config_change(config_changes)
+        except Exception as exc:  # ChangeRefused (409/422) or a validation error
+            self.message.content = f"**Refused:** {describe_refusal(exc)}"
+            self._revert_fields()
+            return
+        applied = ", ".join(f"{k} = {v}" for k, v in {**config_changes, **sim_changes}.items())
+        self.message.content = f"applied {applied}"
+        self._accept_fields()
+
+    def _accept_fields(self) -> None:
+        with self._lock:
+            for f in self.fields:
+                f.shown = f.handle.value
+
+    def _revert_fields(self) -> None:
+        config = self._runner.config_snapshot()
+        sim = self._runner.sim_snapshot()
+        with self._lock:
+            for f in self.fields:
+                src = config if f.source == "config" else (sim or {})
+                if f.key in src:
+                    f.shown = _coerce(f.handle.value, src[f.key])
+                    f.handle.value = f.shown
+
+    def _on_revert(self, _event: Any) -> None:
+        self._revert_fields()
+        self.message.content = "reverted to the running values"
+
+    def _on_estop(self, _event: Any) -> None:
+        # Same rule as POST /api/estop: a write, so it needs the token when one is required
+        # (a stranger on the network must not be able to drop the assist mid-ride either).
+        if not self._writes_ok:
+            self.message.content = "**Refused:** token required"
+            return
+        try:
+            self._runner.estop("e-stop from the live view")
+            self.message.content = "**E-STOP** — safe state latched; Reset to resume"
+        except Exception as exc:
+            self.message.content = f"**E-stop failed:** {describe_refusal(exc)}"
+
+    def _on_reset(self, _event: Any) -> None:
+        if not self._writes_ok:
+            self.message.content = "**Refused:** token required"
+            return
+        try:
+            self._runner.reset("live view")
+            self.message.content = "reset: safe state cleared"
+        except Exception as exc:
+            self.message.content = f"**Reset refused:** {describe_refusal(exc)}"
+
+
+def _profiles(sim: dict[str, Any]) -> tuple[str, ...]:
+    for key in ("rider_profiles", "available_profiles", "profiles"):
+        value = sim.get(key)
+        if isinstance(value, (list, tuple)) and value:
+            return tuple(str(v) for v in value)
+    return DEFAULT_RIDER_PROFILES
+
+
+def _coerce(current: Any, value: Any) -> Any:
+    """`value` in the type of the control's current value (float for numbers, str for dropdowns)."""
+    if isinstance(current, float) or isinstance(current, int):
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            return current
+    return str(value)

@@ -1,0 +1,376 @@
+"""The live viser view: 3-D bike front, strip charts, readouts, status and per-client controls.
+
+`start_view(runner, settings)` starts a `viser.ViserServer` on `settings.viser_port` (same
+host as the REST server) and one display thread. The display thread — never the 1 kHz loop
+thread — wakes at `TICK_HZ` and
+
+* every tick at `SCENE_HZ`: moves the scene to the newest telemetry row and updates the
+  numeric readouts (one `server.atomic()` batch);
+* at `CHART_HZ`: folds the telemetry rows written since the last frame into the min/max
+  strips (`web.charts.MinMaxStrip`, O(new rows)) and pushes the decimated window to the
+  uPlot charts (only when new rows arrived, so a stopped loop costs no traffic);
+* polls `runner.config_snapshot()` / `sim_snapshot()` at display rate so a REST change shows
+  in every client's panel, and `status_snapshot()` at `STATUS_HZ`.
+
+Traffic per client is bounded by construction: three charts × (x + ≤ 3 series) × 2 ×
+`n_buckets` float64 values at CHART_HZ, plus a few hundred bytes of scene/readout updates at
+SCENE_HZ; viser coalesces superseded updates of the same property for a slow client.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+import viser
+import viser.uplot
+
+from controller.telemetry import FIELDS
+from web.charts import DEFAULT_BUCKETS, MinMaxStrip, for_display
+from web.controls import ClientControls, RunnerLike
+from web.scene import BikeScene, ScenePose
+
+log = logging.getLogger(__name__)
+
+TICK_HZ = 60.0
+"""Wake-up rate of the display thread, Hz."""
+SCENE_HZ = 30.0
+"""Scene and readout update rate, Hz."""
+CHART_HZ = 20.0
+"""Strip-chart update rate, Hz."""
+STATUS_HZ = 4.0
+"""Status poll rate, Hz."""
+DEFAULT_WINDOW_S = 10.0
+"""Initial strip-chart window, s."""
+MAX_WINDOW_S = 60.0
+"""Longest window the user may choose, s (longer than the ring: it fills as it runs)."""
+
+_IDX = {name: i for i, name in enumerate(FIELDS)}
+
+CHARTS: tuple[tuple[str, tuple[tuple[str, str, str, float], ...]], ...] = (
+    # title, ((field, legend label, colour, scale to display units), ...)
+    ("handlebar angle θ_H (deg)", (("theta_h_rad", "θ_H (deg)", "#2a6fdb", 180.0 / math.pi),)),
+    (
+        "rider torque (N·m)",
+        (
+            ("rider_torque_nm", "T_H measured", "#2a6fdb", 1.0),
+            ("rider_torque_est_nm", "T̂_H estimated", "#d6336c", 1.0),
+        ),
+    ),
+    (
+        "assist torque (N·m)",
+        (
+            ("assist_torque_nm", "T_M applied", "#f08c00", 1.0),
+            ("assist_cmd_nm", "T_M command", "#868e96", 1.0),
+        ),
+    ),
+)
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return f"{value:+.{digits}f}" if math.isfinite(value) else "—"
+
+
+class LiveView:
+    """A running viser view bound to one runner; `stop()` ends it.
+
+    Args:
+        runner: the loop (see `web.controls.RunnerLike`; plus `.telemetry`).
+        host: bind address of the viser server.
+        port: its port.
+        token_required: whether writes need the token (`server.auth.writes_require_token`).
+        token_ok: predicate token → may write (`server.auth.token_ok` bound to the settings).
+        n_buckets: min/max buckets per chart.
+    """
+
+    def __init__(
+        self,
+        runner: Any,
+        host: str,
+        port: int,
+        token_required: bool,
+        token_ok: Callable[[str | None], bool],
+        n_buckets: int = DEFAULT_BUCKETS,
+    ) -> None:
+        self.runner: RunnerLike = runner
+        self._ring = runner.telemetry
+        self._token_required = token_required
+        self._token_ok = token_ok
+        self._n_buckets = n_buckets
+        self.server = viser.ViserServer(host=host, port=port, label="power steering — live view", verbose=False)
+        self.server.gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
+        self.scene = BikeScene(self.server)
+        self._clients: dict[int, ClientControls] = {}
+        self._clients_lock = threading.Lock()
+        self._build_global_gui()
+        self._sample_hz = float(self.runner.config_snapshot().get("sample_hz", 1000.0))
+        self._strips: list[MinMaxStrip] = []
+        self._next_index = 0
+        self._reset_strips(self.window.value)
+        self.frames = 0
+        """Display frames sent (scene updates), for tests and benchmarks."""
+        self.chart_frames = 0
+        """Chart updates sent."""
+        self.last_sample_t_s = math.nan
+        """t_s of the newest sample shown, s."""
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="viser-view", daemon=True)
+        self._thread.start()
+
+    @property
+    def port(self) -> int:
+        """Port the viser server actually listens on."""
+        return int(self.server.get_port())
+
+    @property
+    def host(self) -> str:
+        return str(self.server.get_host())
+
+    # --- GUI --------------------------------------------------------------------------
+
+    def _build_global_gui(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Live", order=0.0):
+            self.readouts: dict[str, viser.GuiTextHandle] = {
+                "t_s": gui.add_text("sim time (s)", "—", disabled=True),
+                "theta_h": gui.add_text("θ_H (deg)", "—", disabled=True),
+                "rider": gui.add_text("T_H rider (N·m)", "—", disabled=True),
+                "rider_est": gui.add_text("T̂_H est. (N·m)", "—", disabled=True),
+                "assist": gui.add_text("T_M assist (N·m)", "—", disabled=True),
+                "roll": gui.add_text("roll (deg)", "—", disabled=True),
+            }
+        with gui.add_folder("Status", order=2.0):
+            self.status_md = gui.add_markdown("…")
+            self.events_md = gui.add_markdown("")
+        with gui.add_folder("Charts", order=3.0):
+            self.window = gui.add_slider("window (s)", min=1.0, max=MAX_WINDOW_S, step=1.0, initial_value=DEFAULT_WINDOW_S)
+            self.pause = gui.add_checkbox("pause charts", False)
+            self.charts: list[viser.GuiUplotHandle] = []
+            for title, series in CHARTS:
+                n = 2 * self._n_buckets
+                data = (np.linspace(-DEFAULT_WINDOW_S, 0.0, n), *[np.zeros(n) for _ in series])
+                self.charts.append(
+                    gui.add_uplot(
+                        data,
+                        (
+                            viser.uplot.Series(label="t (s)"),
+                            *[viser.uplot.Series(label=label, stroke=colour, width=1.25) for _, label, colour, _ in series],
+                        ),
+                        title=title,
+                        scales={"x": viser.uplot.Scale(time=False, range=(-DEFAULT_WINDOW_S, 0.0))},
+                        legend=viser.uplot.Legend(show=True),
+                        aspect=2.0,
+                    )
+                )
+        self.window.on_update(lambda e: self._on_window(float(e.target.value)))
+
+    def _on_window(self, window_s: float) -> None:
+        self._window_request = window_s
+
+    def _reset_strips(self, window_s: float) -> None:
+        """New strips for `window_s`, back-filled from what the ring still holds."""
+        self._strips = [MinMaxStrip(len(series), window_s, self._sample_hz, self._n_buckets) for _, series in CHARTS]
+        self._window_s = window_s
+        self._window_request = window_s
+        block = self._ring.last(int(window_s * self._sample_hz) + 1)
+        self._next_index = self._ring.count
+        if block is not None:
+            self._push(block.data)
+            self._next_index = block.first_index + len(block)
+        for chart in self.charts:
+            chart.scales = {"x": viser.uplot.Scale(time=False, range=(-window_s, 0.0))}
+
+    def _push(self, data: dict[str, np.ndarray]) -> None:
+        t = data["t_s"]
+        for strip, (_, series) in zip(self._strips, CHARTS):
+            strip.push(t, np.stack([data[f] * k for f, _, _, k in series], axis=1))
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        client.camera.position = (1.6, 1.3, 1.2)
+        client.camera.look_at = (0.0, 0.0, 0.55)
+        controls = ClientControls(client, self.runner, self._token_required, self._token_ok, order=1.0)
+        with self._clients_lock:
+            self._clients[client.client_id] = controls
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._clients_lock:
+            self._clients.pop(client.client_id, None)
+
+    # --- display thread ---------------------------------------------------------------
+
+    def _run(self) -> None:
+        period = 1.0 / TICK_HZ
+        next_t = time.perf_counter()
+        last = {"scene": 0.0, "chart": 0.0, "status": 0.0}
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            try:
+                if now - last["scene"] >= 1.0 / SCENE_HZ - 1e-3:
+                    last["scene"] = now
+                    self._scene_frame()
+                if now - last["chart"] >= 1.0 / CHART_HZ - 1e-3:
+                    last["chart"] = now
+                    self._chart_frame()
+                if now - last["status"] >= 1.0 / STATUS_HZ - 1e-3:
+                    last["status"] = now
+                    self._status_frame()
+            except Exception:  # noqa: BLE001 - the view must never die of one bad frame
+                log.exception("live view frame failed")
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay < 0:
+                next_t = time.perf_counter()
+                delay = 0.0
+            self._stop.wait(delay)
+
+    def _scene_frame(self) -> None:
+        row = self._ring.latest()
+        config = self.runner.config_snapshot()
+        sim = self.runner.sim_snapshot()
+        with self._clients_lock:
+            clients = list(self._clients.values())
+        for c in clients:
+            c.refresh(config, sim)
+        if row is None:
+            return
+        rider = row["rider_torque_nm"] if math.isfinite(row["rider_torque_nm"]) else row["rider_torque_est_nm"]
+        with self.server.atomic():
+            self.scene.set_load(float(sim["mass_kg"]) if sim and isinstance(sim.get("mass_kg"), (int, float)) else None)
+            self.scene.update(
+                ScenePose(
+                    theta_h_rad=row["theta_h_rad"],
+                    roll_rad=row["roll_rad"],
+                    rider_torque_nm=rider,
+                    assist_torque_nm=row["assist_torque_nm"],
+                    safe=row["safe_state"] >= 0.5,
+                )
+            )
+            r = self.readouts
+            r["t_s"].value = f"{row['t_s']:.2f}"
+            r["theta_h"].value = _fmt(math.degrees(row["theta_h_rad"]), 2)
+            r["rider"].value = _fmt(row["rider_torque_nm"])
+            r["rider_est"].value = _fmt(row["rider_torque_est_nm"])
+            r["assist"].value = _fmt(row["assist_torque_nm"])
+            r["roll"].value = _fmt(math.degrees(row["roll_rad"]), 2)
+        self.last_sample_t_s = row["t_s"]
+        self.frames += 1
+
+    def _chart_frame(self) -> None:
+        if self._window_request != self._window_s:
+            self._reset_strips(self._window_request)
+        sample_hz = float(self.runner.config_snapshot().get("sample_hz", self._sample_hz))
+        if sample_hz != self._sample_hz:
+            self._sample_hz = sample_hz
+            self._reset_strips(self._window_s)
+        if self._ring.count < self._next_index:  # ring replaced (runner restarted)
+            self._next_index = 0
+        block = self._ring.since(self._next_index)
+        if block is None:
+            return
+        self._push(block.data)
+        self._next_index = block.first_index + len(block)
+        if self.pause.value:
+            return
+        t_now = float(block.data["t_s"][-1])
+        with self.server.atomic():
+            for chart, strip in zip(self.charts, self._strips):
+                t, v = strip.points()
+                if len(t) < 2:
+                    continue
+                chart.data = (t - t_now, *[for_display(v[:, i]) for i in range(v.shape[1])])
+        self.chart_frames += 1
+
+    def _status_frame(self) -> None:
+        status = self.runner.status_snapshot()
+        safety = status.get("safety") or {}
+        safe = bool(safety.get("safe_state"))
+        cause = safety.get("cause")
+        detail = safety.get("detail") or ""
+        recent = (status.get("timing") or {}).get("recent") or {}
+        rate = recent.get("rate_hz")
+        lines = [
+            f"**{'SAFE STATE' if safe else 'assisting'}**"
+            + (f" — cause: `{cause}`" + (f" ({detail})" if detail else "") if safe else ""),
+            f"backend **{status.get('backend', '?')}** · loop {rate:.1f} Hz" if isinstance(rate, (int, float)) else
+            f"backend **{status.get('backend', '?')}** · loop rate —",
+            f"overruns {status.get('overruns', '—')}"
+            + (f" (recent {recent.get('overruns')})" if recent.get("overruns") is not None else ""),
+        ]
+        text = "  \n".join(lines)
+        if self.status_md.content != text:
+            self.status_md.content = text
+        events = status.get("events") or []
+        ev_lines = []
+        for ev in events[-6:][::-1]:
+            t = ev.get("t")
+            stamp = time.strftime("%H:%M:%S", time.localtime(t)) if isinstance(t, (int, float)) else "?"
+            ev_lines.append(f"`{stamp}` {ev.get('kind', '')} {ev.get('cause') or ''} {ev.get('detail') or ''}".strip())
+        ev_text = ("**events**  \n" + "  \n".join(ev_lines)) if ev_lines else ""
+        if self.events_md.content != ev_text:
+            self.events_md.content = ev_text
+
+    def stop(self) -> None:
+        """Stop the display thread and the viser server (idempotent)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.server.stop()
+
+
+class _NoView:
+    """What start_view returns when the view is disabled (viser_port None or 0)."""
+
+    port: int | None = None
+
+    def stop(self) -> None:
+        pass
+
+
+_active: list[LiveView] = []
+"""Views started in this process (the dashboard reads the port of the newest)."""
+
+
+def active_view() -> LiveView | None:
+    """The most recently started view still running, if any."""
+    return _active[-1] if _active else None
+
+
+class _Handle:
+    """Wraps a LiveView so stop() also unregisters it."""
+
+    def __init__(self, view: LiveView) -> None:
+        self.view = view
+
+    @property
+    def port(self) -> int:
+        return self.view.port
+
+    def stop(self) -> None:
+        self.view.stop()
+        if self.view in _active:
+            _active.remove(self.view)
+
+
+def start_view(runner: Any, settings: Any) -> _Handle | _NoView:
+    """Start the live view for `runner` per `settings` (host, viser_port, token); `.stop()` ends it."""
+    port = getattr(settings, "viser_port", None)
+    if not port:
+        return _NoView()
+    from server.auth import token_ok, writes_require_token
+
+    view = LiveView(
+        runner,
+        host=getattr(settings, "host", "127.0.0.1"),
+        port=int(port),
+        token_required=writes_require_token(settings),
+        token_ok=lambda token: token_ok(settings, token),
+    )
+    _active.append(view)
+    return _Handle(view)
