@@ -54,7 +54,7 @@ class GroundParams:
     """
 
     front_normal_force_n: float = 300.0
-    scrub_lever_m: float = 0.0112
+    scrub_lever_m: float = 0.0105
     tyre_torsional_stiffness_nm_per_rad: float = 40.0
     scrub_speed_ref_m_s: float = 0.5
     speed_m_s: float = 0.0

@@ -7,7 +7,8 @@ literature). So the rider torque is
     T_H = sat( K·(θ_ref − θ_H) + B·(ω_ref − ω_H),  ±T_max )
 
 with human-scale gains: K of tens of N·m/rad, B of a few N·m·s/rad, T_max ≈ 25 N·m (two
-arms on a ~0.3 m lever). T_H is the quantity the assist should make smaller: the rider
+arms on a ~0.3 m lever). Defaults K = 20, B = 6 (docs/hwio.md: a stiffer or less damped
+rider destabilises the DOB-assisted handlebar, whose closed loop lags G_R above ~0.1 Hz). T_H is the quantity the assist should make smaller: the rider
 aims the same way whatever the load, and a heavier or stickier handlebar lags the aim
 more, which the impedance turns into more torque — as a person feels it.
 
@@ -209,8 +210,8 @@ class RiderImpedance:
         max_torque_nm: |T_H| limit, N·m (what two arms can give on the bar).
     """
 
-    stiffness_nm_per_rad: float = 60.0
-    damping_nms_per_rad: float = 4.0
+    stiffness_nm_per_rad: float = 20.0
+    damping_nms_per_rad: float = 6.0
     max_torque_nm: float = 25.0
 
     def __post_init__(self) -> None:

@@ -59,14 +59,14 @@ class SensorModel:
     Attributes:
         encoder_counts_per_rev: resolution of both encoders, counts per revolution.
         torque_noise_nm: standard deviation of the torque-sensor noise, N·m.
-        torque_offset_nm: torque-sensor zero offset, N·m.
+        torque_offset_nm: torque-sensor zero offset, N·m (0.5: the calibration of docs/hwio.md).
         transport_delay_samples: 0, or 1 to deliver every measurement one period late.
         seed: seed of the noise generator (same seed → same noise).
     """
 
     encoder_counts_per_rev: int = 10_000
     torque_noise_nm: float = 0.02
-    torque_offset_nm: float = 0.0
+    torque_offset_nm: float = 0.5
     transport_delay_samples: int = 0
     seed: int = 0
 
@@ -84,7 +84,7 @@ class SensorModel:
 
 
 # The calibrated experiment of docs/hwio.md: the paper's Section VI rider.
-CALIBRATED_ALTERNATING = {"amplitude_deg": 30.0, "ccw_stroke_s": 1.0, "cw_stroke_s": 1.0, "dwell_s": 0.5}
+CALIBRATED_ALTERNATING = {"amplitude_deg": 30.0, "ccw_stroke_s": 1.2, "cw_stroke_s": 2.5, "dwell_s": 0.5}
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,284 @@
+"""The REST API against a real uvicorn server on a loopback port, with a real httpx client and the real SimBike."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.server.conftest import LiveServer
+
+CONFIG_KEYS = {
+    "omega_c_hz", "spring", "assist_mode", "proportional_gain", "torque_limit_nm",
+    "torque_slew_nm_per_s", "sample_hz", "q_variant",
+}
+STATE_KEYS = {
+    "t_s", "theta_h_rad", "theta_m_rad", "rider_torque_nm", "rider_torque_est_nm",
+    "assist_torque_nm", "roll_rad", "roll_rate_rad_s", "safe_state",
+}
+
+
+def _wait_ticks(live: LiveServer, n: int, timeout_s: float = 10.0) -> None:
+    target = live.runner.telemetry.count + n
+    deadline = time.monotonic() + timeout_s
+    while live.runner.telemetry.count < target:
+        assert time.monotonic() < deadline, "loop did not progress"
+        time.sleep(0.01)
+
+
+@pytest.fixture(autouse=True)
+def _restore(sim_server: LiveServer) -> Any:
+    """Each test starts from the default config, out of the safe state."""
+    yield
+    c = sim_server.client
+    c.patch("/api/config", json={"omega_c_hz": 8.0, "spring": "B", "assist_mode": "dob", "proportional_gain": 1.0,
+                                 "torque_limit_nm": 5.0, "torque_slew_nm_per_s": 200.0, "force": True})
+    c.post("/api/reset")
+
+
+def test_health_docs_and_openapi(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    assert c.get("/healthz").json() == {"ok": True, "running": True, "safe_state": False}
+    assert c.get("/docs").status_code == 200
+    spec = c.get("/openapi.json").json()
+    for path in ("/api/config", "/api/sim", "/api/state", "/api/status", "/api/estop", "/api/reset",
+                 "/api/heartbeat", "/api/analysis/frequency-response", "/api/analysis/stability", "/healthz"):
+        assert path in spec["paths"], path
+    patch = spec["paths"]["/api/config"]["patch"]
+    assert "409" in patch["responses"] and "422" in patch["responses"]
+    assert "ConfigOut" in spec["components"]["schemas"]
+
+
+def test_config_round_trip(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    cfg = c.get("/api/config").json()
+    assert CONFIG_KEYS <= set(cfg)
+    assert cfg["omega_c_hz"] == 8.0 and cfg["spring"] == "B" and cfg["assist_mode"] == "dob"
+    assert cfg["stable"] is True
+    r = c.patch("/api/config", json={"omega_c_hz": 10.0, "proportional_gain": 2.0, "torque_limit_nm": 4.0})
+    assert r.status_code == 200, r.text
+    new = r.json()
+    assert new["omega_c_hz"] == 10.0 and new["proportional_gain"] == 2.0 and new["torque_limit_nm"] == 4.0
+    assert c.get("/api/config").json() == new
+    assert sim_server.runner.config_snapshot() == new
+    r = c.patch("/api/config", json={"spring": "A", "assist_mode": "proportional_estimated"})
+    assert r.status_code == 200, r.text
+    assert r.json()["spring"] == "A" and r.json()["assist_mode"] == "proportional_estimated"
+    # the loop really runs the new config
+    _wait_ticks(sim_server, 5)
+    assert sim_server.runner._core.config.omega_c_hz == 10.0
+    assert sim_server.runner._core.limits.max_abs_nm == 4.0
+
+
+def test_bumpless_change_of_omega_c(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    runner = sim_server.runner
+    _wait_ticks(sim_server, 1500)
+    before = runner.telemetry.count
+    r = c.patch("/api/config", json={"omega_c_hz": 11.0})
+    assert r.status_code == 200
+    after = runner.telemetry.count
+    _wait_ticks(sim_server, 300)
+    window = runner.telemetry.since(before - 500)
+    assert window is not None
+    cmd = window.data["assist_cmd_nm"]
+    applied = window.data["assist_torque_nm"]
+    assert not np.any(window.data["safe_state"])
+    d_cmd = np.abs(np.diff(cmd))
+    typical = np.percentile(d_cmd[:400], 99)
+    change = slice(500 - 5, 500 + (after - before) + 5)  # the ticks around the change
+    assert d_cmd[change].max() <= max(5 * typical, 0.05), (d_cmd[change].max(), typical)
+    assert np.abs(np.diff(applied)).max() <= 200.0 * 1e-3 + 1e-9  # the slew limit holds throughout
+
+
+def test_stability_guard_409_and_force(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    before = c.get("/api/config").json()
+    r = c.patch("/api/config", json={"omega_c_hz": 25.0})
+    assert r.status_code == 409
+    detail = r.json()["detail"]
+    pole = detail["least_stable_pole"]
+    assert pole["abs"] > 1.0 and pole["plane"] == "z"
+    assert pole["freq_hz"] > 0 and pole["damping"] < 0
+    assert "unstable" in detail["message"] and "force" in detail["message"]
+    assert c.get("/api/config").json() == before
+    # stable at 8 Hz in dob; 25 Hz is fine with assist off (the guard checks the resulting loop)
+    r = c.patch("/api/config", json={"omega_c_hz": 25.0, "assist_mode": "off"})
+    assert r.status_code == 200 and r.json()["stable"] is True
+    r = c.patch("/api/config", json={"assist_mode": "dob"})
+    assert r.status_code == 409
+    # force: applied and recorded
+    r = c.patch("/api/config", json={"assist_mode": "dob", "force": True})
+    assert r.status_code == 200
+    assert r.json()["forced_unstable"] is True and r.json()["stable"] is False
+    events = c.get("/api/status").json()["events"]
+    assert any(e["kind"] == "config_forced" for e in events)
+    # the limiter keeps the unstable loop's torque bounded
+    _wait_ticks(sim_server, 300)
+    w = sim_server.runner.telemetry.last(300)
+    assert w is not None and np.nanmax(np.abs(w.data["assist_torque_nm"])) <= 5.0
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"omega_c_hz": "8"},
+        {"omega_c_hz": None},
+        {"omega_c_hz": 0.1},
+        {"omega_c_hz": 250.0},
+        {"omega_c_hz": -8},
+        {"spring": "C"},
+        {"spring": 1},
+        {"assist_mode": "turbo"},
+        {"unknown_field": 1},
+        {"proportional_gain": 1e9},
+        {"torque_limit_nm": 0.0},
+        {"torque_limit_nm": 1e9},
+        {"torque_slew_nm_per_s": -1.0},
+        {"sample_hz": 2000.0},
+        {"force": "yes"},
+        [1, 2],
+    ],
+)
+def test_config_422_leaves_state_unchanged(sim_server: LiveServer, body: Any) -> None:
+    c = sim_server.client
+    before = c.get("/api/config").json()
+    r = c.patch("/api/config", json=body)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"]
+    assert c.get("/api/config").json() == before
+
+
+@pytest.mark.parametrize("raw", ['{"omega_c_hz": NaN}', '{"omega_c_hz": Infinity}', '{"torque_limit_nm": -Infinity}', "{not json"])
+def test_config_422_nonfinite_json(sim_server: LiveServer, raw: str) -> None:
+    c = sim_server.client
+    before = c.get("/api/config").json()
+    r = c.patch("/api/config", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert c.get("/api/config").json() == before
+
+
+def test_sim_get_patch_and_422(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    sim = c.get("/api/sim").json()
+    assert sim["mass_kg"] == 10.0 and "rider_profile" in sim
+    r = c.patch("/api/sim", json={"mass_kg": 12.5})
+    assert r.status_code == 200, r.text
+    assert r.json()["mass_kg"] == 12.5
+    assert c.get("/api/sim").json()["mass_kg"] == 12.5
+    for bad in ({"mass_kg": 99.0}, {"mass_kg": "x"}, {"rider_profile": "moonwalk"}, {"no_such_knob": 1}):
+        r = c.patch("/api/sim", json=bad)
+        assert r.status_code == 422, (bad, r.text)
+        assert c.get("/api/sim").json()["mass_kg"] == 12.5
+    assert c.patch("/api/sim", json={"mass_kg": 10.0}).status_code == 200
+
+
+def test_state_body(sim_server: LiveServer) -> None:
+    state = sim_server.client.get("/api/state").json()
+    assert STATE_KEYS <= set(state)
+    assert state["safe_state"] is False
+    assert isinstance(state["t_s"], float) and state["t_s"] > 0
+
+
+def test_estop_ramps_to_zero_then_reset(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    runner = sim_server.runner
+    _wait_ticks(sim_server, 200)
+    start = runner.telemetry.count
+    r = c.post("/api/estop", json={"cause": "test estop"})
+    assert r.status_code == 200
+    assert r.json()["safe_state"] is True and r.json()["cause"] == "estop"
+    _wait_ticks(sim_server, 120)
+    w = runner.telemetry.since(start - 10)
+    assert w is not None
+    safe = w.data["safe_state"]
+    first = int(np.argmax(safe > 0.5))
+    torque = np.abs(w.data["assist_torque_nm"])
+    ramp_ticks = int(math.ceil(0.05 * 1000))
+    assert np.all(np.diff(torque[first:]) <= 1e-12)  # monotone ramp down
+    assert np.all(torque[first + ramp_ticks :] == 0.0)
+    state = c.get("/api/state").json()
+    assert state["safe_state"] is True and state["assist_torque_nm"] == 0.0
+    status = c.get("/api/status").json()
+    assert status["safety"]["cause"] == "estop"
+    assert status["events"][-1]["kind"] == "safe_state_entered" and status["events"][-1]["detail"] == "test estop"
+    # stays latched
+    time.sleep(0.1)
+    assert c.get("/api/state").json()["safe_state"] is True
+    r = c.post("/api/reset")
+    assert r.status_code == 200 and r.json()["safe_state"] is False
+    _wait_ticks(sim_server, 5)
+    assert c.get("/api/state").json()["safe_state"] is False
+
+
+def test_status_body(sim_server: LiveServer) -> None:
+    s = sim_server.client.get("/api/status").json()
+    assert s["backend"] == "sim" and s["running"] is True
+    t = s["timing"]
+    for scope in ("since_start", "recent"):
+        for q in ("period_s", "lateness_s", "compute_s"):
+            assert set(t[scope][q]) == {"mean", "p50", "p99", "max"}
+    assert t["recent"]["period_s"]["p50"] == pytest.approx(1e-3, rel=0.2)
+    assert "overruns" in s and "fault_counts" in s and "backend_counters" in s
+    assert s["heartbeat"]["required"] is False
+
+
+def test_analysis_endpoints(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    fr = c.get("/api/analysis/frequency-response", params={"n": 50, "f_min_hz": 0.05, "f_max_hz": 50}).json()
+    assert len(fr["f_hz"]) == 50
+    for key in ("ideal", "with_mass", "closed_loop"):
+        assert len(fr[key]["mag_db"]) == 50 and len(fr[key]["phase_deg"]) == 50
+    assert fr["omega_c_hz"] == 8.0
+    st = c.get("/api/analysis/stability").json()
+    assert st["discrete"]["stable"] is True and st["discrete"]["sample_hz"] == 1000.0
+    assert st["discrete"]["max_abs"] >= 0.99 and all(len(p) == 2 for p in st["discrete"]["poles"])
+    assert st["continuous"]["stable"] is True
+    st = c.get("/api/analysis/stability", params={"omega_c_hz": 25, "spring": "B"}).json()
+    assert st["discrete"]["stable"] is False
+    assert st["discrete"]["least_stable"]["abs"] > 1.0
+    for params in ({"omega_c_hz": "nan"}, {"omega_c_hz": 0.1}, {"spring": "Z"}, {"n": 1}, {"n": 100000},
+                   {"f_min_hz": 10, "f_max_hz": 1}, {"f_min_hz": -1}):
+        path = "/api/analysis/frequency-response" if set(params) & {"n", "f_min_hz"} else "/api/analysis/stability"
+        assert c.get(path, params=params).status_code == 422, params
+
+
+def test_loop_keeps_its_rate_while_requests_are_served(sim_server: LiveServer) -> None:
+    runner = sim_server.runner
+    c = sim_server.client
+    stop = threading.Event()
+    counts = {"n": 0}
+
+    def hammer() -> None:
+        import httpx
+
+        with httpx.Client(base_url=sim_server.url, timeout=10) as client:
+            while not stop.is_set():
+                client.get("/api/status")
+                client.get("/api/state")
+                counts["n"] += 2
+
+    t0_ticks, t0_over = runner.timing.ticks, runner.timing.overruns
+    t0 = time.monotonic()
+    threads = [threading.Thread(target=hammer) for _ in range(2)]
+    for th in threads:
+        th.start()
+    for k in range(20):
+        c.patch("/api/config", json={"omega_c_hz": 8.0 + (k % 3)})
+    time.sleep(1.5)
+    stop.set()
+    for th in threads:
+        th.join()
+    elapsed = time.monotonic() - t0
+    ticks = runner.timing.ticks - t0_ticks
+    over = runner.timing.overruns - t0_over
+    assert counts["n"] > 20
+    # loose: the loop progressed at a sane fraction of 1 kHz, and skipped (did not burst) when late
+    assert ticks > 0.4 * 1000 * elapsed, (ticks, elapsed)
+    assert ticks <= 1000 * elapsed + 5
+    assert over / max(ticks + over, 1) < 0.5
+    assert c.get("/api/state").json()["safe_state"] is False
