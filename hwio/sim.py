@@ -100,6 +100,7 @@ class SimConfig:
         ground: T_ℓ parameters.
         sensors: sensor corruption.
         stiction_ratio: static over Coulomb friction (1 = no extra breakaway torque).
+        dry_friction_scale: multiplies f_H and f_M (0 = no dry friction, for linear checks).
         motor_max_torque_nm: what the drive can deliver, N·m (commands beyond are clipped).
         sample_hz: controller period's inverse, Hz (fixed for a bike's life).
         substeps: integration steps per period.
@@ -113,6 +114,7 @@ class SimConfig:
     ground: GroundParams = field(default_factory=GroundParams)
     sensors: SensorModel = field(default_factory=SensorModel)
     stiction_ratio: float = 1.0
+    dry_friction_scale: float = 1.0
     motor_max_torque_nm: float = 20.0
     sample_hz: float = 1000.0
     substeps: int = 10
@@ -127,6 +129,8 @@ class SimConfig:
         make_profile(self.rider_profile, self.rider_params)  # validates name and parameters
         if not (math.isfinite(self.stiction_ratio) and 1.0 <= self.stiction_ratio <= 3.0):
             raise ValueError(f"stiction_ratio must be within 1…3, got {self.stiction_ratio!r}")
+        if not (math.isfinite(self.dry_friction_scale) and 0.0 <= self.dry_friction_scale <= 10.0):
+            raise ValueError(f"dry_friction_scale must be within 0…10, got {self.dry_friction_scale!r}")
         if not (math.isfinite(self.motor_max_torque_nm) and 0.0 < self.motor_max_torque_nm <= 100.0):
             raise ValueError(f"motor_max_torque_nm must be within 0…100 N·m, got {self.motor_max_torque_nm!r}")
         if not (math.isfinite(self.sample_hz) and 100.0 <= self.sample_hz <= 10_000.0):
@@ -362,6 +366,7 @@ class SimBike(BikeIO):
         k = self._k
         jh, ch, fh = self._bar.inertia_kgm2, self._bar.viscous_nms_per_rad, self._bar.coulomb_nm
         jm, cm, fm = self._motor.inertia_kgm2, self._motor.viscous_nms_per_rad, self._motor.coulomb_nm
+        fh, fm = fh * cfg.dry_friction_scale, fm * cfg.dry_friction_scale
         fh_static, fm_static = fh * cfg.stiction_ratio, fm * cfg.stiction_ratio
         rider = cfg.rider
         profile = self._profile

@@ -1,0 +1,322 @@
+"""CanBike: the real bike over CAN (registry name "can"), frames of hwio/powersteer.dbc.
+
+Any python-can interface works without code changes — `interface`, `channel`, `bitrate`
+and any extra keyword (e.g. `host`, `port` for socketcand) go straight to `can.Bus`:
+
+    CanBike(interface="socketcan", channel="can0")
+    CanBike(interface="slcan", channel="/dev/ttyACM0", bitrate=1_000_000)
+    CanBike(interface="pcan", channel="PCAN_USBBUS1")
+    CanBike(interface="virtual", channel="bike")                       # tests, in-process
+    CanBike(interface="socketcand", channel="can0", host="127.0.0.1", port=29536)  # emulator
+
+Reading. `read()` takes every frame waiting in the receive queue; if no new `Encoders`
+frame (the frame that closes a sensor cycle) has arrived since the previous read it waits
+up to `rx_wait_s` for one. It then returns the latest accepted value of every sensor.
+Frames with a wrong checksum or alive counter are counted and dropped, never used.
+
+Staleness. Each sample carries `age_s`, the age of its oldest sensor value on this
+process's clock. A 1 kHz value older than `stale_after_s` (default 5 ms = 5 periods) or a
+100 Hz value older than `slow_stale_after_s` (default 50 ms) marks the sample STALE. What
+to do then (zero torque, safe state) is the loop's decision.
+
+Errors. A send or receive error, an error frame or a bus in the ERROR (bus-off) state set
+BUS_ERROR on the next sample and count in `counters`; nothing raises out of `read()` or
+`write()`. Only the constructor raises: ValueError for bad options, ConnectionError when
+the bus cannot be opened.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable
+
+import can
+
+from hwio.base import BackendCounters, BikeIO, Health, SensorSample
+from hwio.frames import (
+    DRIVE_FAULT_SIGNALS,
+    DRIVE_STATUS,
+    ENCODERS,
+    IMU,
+    MOTOR_TORQUE_CMD,
+    RIDER_TORQUE,
+    AliveCounterCheck,
+    FrameCodec,
+    FrameError,
+)
+
+TWO_PI = 2.0 * math.pi
+TORQUE_CMD_LIMIT_NM = 32.767
+"""Largest torque the command frame can carry, N·m."""
+FAST_FRAMES = (ENCODERS, RIDER_TORQUE)
+SLOW_FRAMES = (IMU, DRIVE_STATUS)
+
+
+class CanBike(BikeIO):
+    """The bike behind the seam over a python-can bus; see the module docstring.
+
+    Args:
+        interface: python-can interface name ("socketcan", "slcan", "pcan", "virtual", "socketcand", …).
+        channel: the interface's channel.
+        bitrate: bit/s (ignored by interfaces without one, e.g. virtual).
+        encoder_counts_per_rev: encoder resolution, counts/rev (must match the bike).
+        stale_after_s: age limit of the 1 kHz sensor frames, s.
+        slow_stale_after_s: age limit of the 100 Hz frames (IMU, drive status), s.
+        rx_wait_s: how long `read()` waits for a new sensor cycle, s.
+        counter_max_delta: alive-counter steps accepted between two frames (2 = one may be lost).
+        torque_sensor: False when the bike has no rider-torque sensor (rider_torque_nm None).
+        imu: False when the bike has no IMU (roll None).
+        clock: monotonic time source, s (tests inject a fake one).
+        bus: an already open bus to use instead of opening one (not shut down by close()).
+        **bus_options: passed to `can.Bus` (host, port, receive_own_messages, …).
+    """
+
+    name = "can"
+
+    def __init__(
+        self,
+        interface: str = "socketcan",
+        channel: str | int = "can0",
+        bitrate: int = 1_000_000,
+        encoder_counts_per_rev: int = 10_000,
+        stale_after_s: float = 0.005,
+        slow_stale_after_s: float = 0.05,
+        rx_wait_s: float = 0.002,
+        counter_max_delta: int = 2,
+        torque_sensor: bool = True,
+        imu: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+        bus: can.BusABC | None = None,
+        **bus_options: Any,
+    ) -> None:
+        for name, value in (("stale_after_s", stale_after_s), ("slow_stale_after_s", slow_stale_after_s), ("rx_wait_s", rx_wait_s)):
+            if not (math.isfinite(value) and 0.0 <= value <= 60.0):
+                raise ValueError(f"{name} must be within 0…60 s, got {value!r}")
+        if not (isinstance(encoder_counts_per_rev, int) and encoder_counts_per_rev >= 16):
+            raise ValueError(f"encoder_counts_per_rev must be an integer ≥ 16, got {encoder_counts_per_rev!r}")
+        self._codec = FrameCodec()
+        self._rad_per_count = TWO_PI / encoder_counts_per_rev
+        self._stale_after_s = stale_after_s
+        self._slow_stale_after_s = slow_stale_after_s
+        self._rx_wait_s = rx_wait_s
+        self._torque_sensor = torque_sensor
+        self._imu = imu
+        self._clock = clock
+        self._counters = BackendCounters(
+            extra={
+                "unknown_id": 0,
+                "bad_length": 0,
+                "decode_errors": 0,
+                "error_frames": 0,
+                "send_errors": 0,
+                "recv_errors": 0,
+                "commands_clamped": 0,
+                "nonfinite_commands": 0,
+            }
+        )
+        self._checks = {name: AliveCounterCheck(counter_max_delta) for name in (*FAST_FRAMES, *SLOW_FRAMES)}
+        self._latest: dict[str, dict[str, Any]] = {}
+        self._received_at: dict[str, float] = {}
+        self._cycle_seen = False
+        self._pending_bus_error = ""
+        self._closed = False
+        self._owns_bus = bus is None
+        if bus is None:
+            try:
+                bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate, **bus_options)
+            except (can.CanError, OSError, ImportError, TimeoutError) as exc:
+                raise ConnectionError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
+        self._bus: can.BusABC = bus
+        self.channel_info = f"{interface}:{channel}"
+        self._t0 = clock()
+
+    # --- the seam ------------------------------------------------------------------------
+
+    @property
+    def counters(self) -> BackendCounters:
+        return self._counters
+
+    def read(self) -> SensorSample:
+        self._cycle_seen = False
+        if not self._closed:
+            self._drain(wait_s=0.0)
+            if not self._cycle_seen and self._rx_wait_s > 0.0:
+                deadline = self._clock() + self._rx_wait_s
+                while not self._cycle_seen and not self._pending_bus_error:
+                    remaining = deadline - self._clock()
+                    if remaining <= 0.0:
+                        break
+                    self._drain(wait_s=remaining)
+        return self._sample()
+
+    def write(self, motor_torque_nm: float) -> None:
+        if self._closed:
+            return
+        if not math.isfinite(motor_torque_nm):
+            self._counters.extra["nonfinite_commands"] += 1
+            self._send_command(0.0, enable=False)
+            return
+        if abs(motor_torque_nm) > TORQUE_CMD_LIMIT_NM:
+            self._counters.extra["commands_clamped"] += 1
+            motor_torque_nm = math.copysign(TORQUE_CMD_LIMIT_NM, motor_torque_nm)
+        self._send_command(float(motor_torque_nm), enable=True)
+
+    def close(self) -> None:
+        """Command zero torque (drive disabled), then release the bus. Idempotent."""
+        if self._closed:
+            return
+        self._send_command(0.0, enable=False)
+        self._closed = True
+        if self._owns_bus:
+            try:
+                self._bus.shutdown()
+            except Exception:  # a bus that is already gone cannot be shut down twice
+                pass
+
+    # --- receiving -----------------------------------------------------------------------
+
+    def _drain(self, wait_s: float) -> None:
+        """Handle every waiting frame; block up to wait_s for the first one."""
+        timeout: float = wait_s
+        while True:
+            try:
+                msg = self._bus.recv(timeout=timeout)
+            except Exception as exc:  # adapter gone, bus shut down, socket error …
+                self._counters.extra["recv_errors"] += 1
+                self._bus_error(f"receive failed: {exc}")
+                return
+            if msg is None:
+                return
+            self._handle(msg)
+            timeout = 0.0
+
+    def _handle(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self._counters.extra["error_frames"] += 1
+            self._bus_error("error frame on the bus")
+            return
+        name = self._codec.name_of(msg.arbitration_id)
+        if name is None or name == MOTOR_TORQUE_CMD:
+            if name is None:
+                self._counters.extra["unknown_id"] += 1
+            return  # our own command (echo) or a frame of another node
+        self._counters.frames_rx += 1
+        try:
+            frame = self._codec.decode(msg)
+        except FrameError as exc:
+            key = {"checksum": None, "length": "bad_length", "decode": "decode_errors"}.get(exc.kind, "decode_errors")
+            if key is None:
+                self._counters.bad_checksum += 1
+            else:
+                self._counters.extra[key] += 1
+            return
+        if not self._checks[name].check(frame.counter):
+            self._counters.bad_counter += 1
+            return
+        self._latest[name] = frame.signals
+        self._received_at[name] = self._clock()
+        if name == ENCODERS:
+            self._cycle_seen = True
+
+    def _bus_error(self, detail: str) -> None:
+        self._counters.bus_errors += 1
+        self._pending_bus_error = detail
+
+    # --- the sample ----------------------------------------------------------------------
+
+    def _age(self, name: str, now: float) -> float:
+        received = self._received_at.get(name)
+        return math.inf if received is None else now - received
+
+    def _sample(self) -> SensorSample:
+        now = self._clock()
+        health = Health.OK
+        details: list[str] = []
+        fast = [ENCODERS] + ([RIDER_TORQUE] if self._torque_sensor else [])
+        slow = ([IMU] if self._imu else []) + [DRIVE_STATUS]
+        ages = {name: self._age(name, now) for name in (*fast, *slow)}
+        for name in fast:
+            if ages[name] > self._stale_after_s:
+                health |= Health.STALE
+                details.append(f"{name} {'never received' if math.isinf(ages[name]) else f'{ages[name] * 1e3:.1f} ms old'}")
+        for name in slow:
+            if ages[name] > self._slow_stale_after_s:
+                health |= Health.STALE
+                details.append(f"{name} {'never received' if math.isinf(ages[name]) else f'{ages[name] * 1e3:.1f} ms old'}")
+        if health & Health.STALE:
+            self._counters.stale_samples += 1
+
+        encoders = self._latest.get(ENCODERS, {})
+        theta_h = encoders.get("HandlebarCounts", 0) * self._rad_per_count
+        theta_m = encoders.get("MotorCounts", 0) * self._rad_per_count
+
+        rider_torque: float | None = None
+        if self._torque_sensor:
+            torque_frame = self._latest.get(RIDER_TORQUE)
+            rider_torque = float(torque_frame["RiderTorque"]) if torque_frame else 0.0
+            if torque_frame and torque_frame.get("TorqueSensorFault"):
+                health |= Health.HW_FAULT
+                details.append("torque sensor fault")
+        else:
+            health |= Health.NO_TORQUE_SENSOR
+
+        roll = roll_rate = None
+        if self._imu and IMU in self._latest:
+            roll, roll_rate = float(self._latest[IMU]["Roll"]), float(self._latest[IMU]["RollRate"])
+            if self._latest[IMU].get("ImuFault"):
+                health |= Health.HW_FAULT
+                details.append("IMU fault")
+
+        status = self._latest.get(DRIVE_STATUS)
+        if status:
+            faults = [name[5:] for name in DRIVE_FAULT_SIGNALS if status.get(name)]
+            if faults:
+                health |= Health.HW_FAULT
+                details.append("drive fault: " + ", ".join(faults))
+
+        if self._pending_bus_error:
+            health |= Health.BUS_ERROR
+            details.append(self._pending_bus_error)
+            self._pending_bus_error = ""
+        elif self._bus_state_is_error():
+            health |= Health.BUS_ERROR
+            details.append("bus in error state (bus-off)")
+            self._counters.bus_errors += 1
+
+        if not (math.isfinite(theta_h) and math.isfinite(theta_m)) or abs(theta_h) > math.pi:
+            health |= Health.IMPLAUSIBLE
+            details.append(f"handlebar angle {theta_h:.3f} rad out of range")
+
+        known_ages = [a for n, a in ages.items() if not math.isinf(a)]
+        age = max(known_ages) if len(known_ages) == len(ages) else math.inf
+        received_encoders = self._received_at.get(ENCODERS)
+        return SensorSample(
+            t_s=(received_encoders if received_encoders is not None else now) - self._t0,
+            theta_h_rad=theta_h,
+            theta_m_rad=theta_m,
+            rider_torque_nm=rider_torque,
+            roll_rad=roll,
+            roll_rate_rad_s=roll_rate,
+            age_s=age,
+            health=health,
+            detail="; ".join(details),
+        )
+
+    def _bus_state_is_error(self) -> bool:
+        try:
+            return self._bus.state == can.BusState.ERROR
+        except Exception:  # interfaces without state reporting
+            return False
+
+    # --- sending -------------------------------------------------------------------------
+
+    def _send_command(self, torque_nm: float, enable: bool) -> None:
+        msg = self._codec.encode(MOTOR_TORQUE_CMD, {"TorqueCmd": round(torque_nm, 3), "Enable": int(enable)})
+        try:
+            self._bus.send(msg, timeout=0.001)
+        except Exception as exc:  # can.CanError, OSError, a closed bus …
+            self._counters.extra["send_errors"] += 1
+            self._bus_error(f"send failed: {exc}")
+            return
+        self._counters.frames_tx += 1
