@@ -291,3 +291,38 @@ def margins(config: AssistConfig, discrete: bool = True, actual_plant: PlantPara
         if pm is None or abs(value) < abs(pm):
             pm, pm_f = value, float(f[i] + frac * (f[i + 1] - f[i]))
     return Margins(gm_db, gm_f, pm, pm_f)
+
+
+def matching_band_hz(config: AssistConfig, tol_db: float = 1.0, tol_deg: float = 10.0) -> float:
+    """Highest frequency (Hz) up to which the discrete closed loop stays within `tol_db` and
+    `tol_deg` of the ideal G_R: the band in which the rider feels the no-toddler handlebar."""
+    f = np.logspace(-3, math.log10(0.45 * config.sample_hz), 600)
+    cl = discrete_closed_loop_response(config, f)
+    ratio = cl / g_r(2j * np.pi * f, config.plant)
+    ok = (np.abs(20 * np.log10(np.abs(ratio))) <= tol_db) & (np.abs(np.degrees(np.angle(ratio))) <= tol_deg)
+    if not ok[0]:
+        return 0.0
+    bad = np.nonzero(~ok)[0]
+    return float(f[bad[0] - 1]) if bad.size else float(f[-1])
+
+
+def highest_stable_omega_c_hz(config: AssistConfig, discrete: bool = True, lo_hz: float = 0.5, hi_hz: float = 200.0) -> float | None:
+    """The ω_c (Hz) above which the loop of `config` (its mode, spring, rate) first goes unstable,
+    by bisection to 0.05 Hz; None if stable over the whole range. Assumes one crossing, which the
+    sweep in the README confirms for the Table I plant."""
+    from dataclasses import replace
+
+    key = "discrete" if discrete else "continuous"
+
+    def stable(fc: float) -> bool:
+        return stability(replace(config, omega_c_hz=fc))[key].stable
+
+    hi_hz = min(hi_hz, 0.45 * config.sample_hz)
+    if stable(hi_hz):
+        return None
+    if not stable(lo_hz):
+        return lo_hz
+    while hi_hz - lo_hz > 0.05:
+        mid = 0.5 * (lo_hz + hi_hz)
+        lo_hz, hi_hz = (mid, hi_hz) if stable(mid) else (lo_hz, mid)
+    return lo_hz

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.analysis import frequency_response, margins, stability
+from controller.analysis import frequency_response, highest_stable_omega_c_hz, margins, matching_band_hz, stability
+from dataclasses import replace
 from controller.assist import AssistConfig, AssistMode
 from controller.linear_sim import simulate, sine_torque
 from controller.params import SpringType, default_params
@@ -111,6 +112,29 @@ def run(args: argparse.Namespace) -> int:
     fig.savefig(out / "fig15_torque.png", dpi=120)
     plt.close(fig)
 
+    sweep_rows = []
+    for spring in ("A", "B"):
+        for fc in (2.0, 5.0, 8.0, 10.0, 15.0, 20.0, 25.0, 50.0, 100.0):
+            cfg = replace(config, omega_c_hz=fc).with_spring(spring)
+            rep = stability(cfg)
+            sweep_rows.append({
+                "spring": spring, "omega_c_hz": fc,
+                "continuous_stable": rep["continuous"].stable, "discrete_stable": rep["discrete"].stable,
+                "discrete_max_abs_z": 1.0 - rep["discrete"].stability_margin,
+                "least_stable_freq_hz": rep["discrete"].least_stable_freq_hz,
+                "match_band_1db_10deg_hz": matching_band_hz(cfg),
+            })
+    with open(out / "stability_sweep.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(sweep_rows[0]))
+        writer.writeheader()
+        writer.writerows(sweep_rows)
+    thresholds = {
+        spring: {
+            "continuous": highest_stable_omega_c_hz(config.with_spring(spring), discrete=False),
+            "discrete": highest_stable_omega_c_hz(config.with_spring(spring), discrete=True),
+        }
+        for spring in ("A", "B")
+    }
     reports = stability(config)
     mg = margins(config, discrete=True)
     settled = run_.t_s > 10.0
@@ -120,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
         "stability": {name: {"stable": r.stable, "least_stable": r.least_stable, "stability_margin": r.stability_margin,
                              "least_stable_freq_hz": r.least_stable_freq_hz} for name, r in reports.items()},
         "margins_discrete": mg.__dict__,
+        "highest_stable_omega_c_hz": thresholds,
+        "match_band_1db_10deg_hz": matching_band_hz(config),
         "simulation": {
             "theta_assisted_peak_deg": float(np.degrees(np.max(np.abs(run_.theta_assisted_rad)))),
             "theta_ideal_peak_deg": float(np.degrees(np.max(np.abs(run_.theta_ideal_rad)))),
