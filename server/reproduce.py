@@ -137,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
     }
     reports = stability(config)
     mg = margins(config, discrete=True)
-    settled = run_.t_s > 10.0
+    settle_s = min(10.0, 0.5 * args.duration_s)
+    settled = run_.t_s > settle_s
     summary = {
         "config": {"omega_c_hz": config.omega_c_hz, "spring": args.spring, "q_variant": config.q_variant.value,
                    "sample_hz": config.sample_hz, "discretization": config.discretization},
@@ -150,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
             "theta_assisted_peak_deg": float(np.degrees(np.max(np.abs(run_.theta_assisted_rad)))),
             "theta_ideal_peak_deg": float(np.degrees(np.max(np.abs(run_.theta_ideal_rad)))),
             "theta_loaded_peak_deg": float(np.degrees(np.max(np.abs(run_.theta_loaded_rad)))),
-            "estimate_rms_error_nm_after_10s": float(np.sqrt(np.mean((run_.rider_torque_est_nm - run_.rider_torque_nm)[settled] ** 2))),
+            "estimate_rms_error_nm_after_settling": float(np.sqrt(np.mean((run_.rider_torque_est_nm - run_.rider_torque_nm)[settled] ** 2))),
             "finite": bool(np.all(np.isfinite(run_.theta_assisted_rad))),
         },
     }
