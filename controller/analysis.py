@@ -39,6 +39,9 @@ class Bode:
 def _bode(h: NDArray[np.complex128]) -> Bode:
     mag = 20.0 * np.log10(np.abs(h))
     phase = np.degrees(np.unwrap(np.angle(h)))
+    if phase.size and np.isfinite(phase[0]) and phase[0] > 0.0:
+        # These are all lagging responses (an integrator at least): start in (−360°, 0°].
+        phase = phase - 360.0
     return Bode(mag_db=mag.tolist(), phase_deg=phase.tolist())
 
 
