@@ -33,7 +33,7 @@ import numpy as np
 from controller.models import motor_section
 from controller.params import PlantParams, SpringType, SPRING_STIFFNESS_NM_PER_RAD, default_params
 from controller.qfilter import QFilter, QVariant
-from controller.sections import DiscretizationMethod, Matrix, SectionCascade, SectionSpec
+from controller.sections import DiscretizationMethod, Matrix, SectionCascade, SectionCoefficients, SectionSpec
 
 
 class AssistMode(str, Enum):
@@ -115,6 +115,14 @@ class AssistOutput:
 
     motor_torque_cmd_nm: float
     rider_torque_est_nm: float
+
+
+@dataclass(frozen=True)
+class PreparedConfig:
+    """A configuration with its filters already discretised (see `AssistController.prepare`)."""
+
+    config: AssistConfig
+    coefficients: dict[str, list[SectionCoefficients]]
 
 
 # Block names, the input each takes, and its sign in T̂_H.
@@ -210,26 +218,39 @@ class AssistController:
             block.update(motor_torque_applied_nm)
         self._pending = False
 
-    def reconfigure(self, config: AssistConfig) -> None:
+    def prepare(self, config: AssistConfig) -> "PreparedConfig":
+        """Discretise the filters for `config` (≈10 ms of scipy): call off the control loop,
+        then hand the result to `reconfigure` at a tick boundary, where it costs only floats."""
+        if (config.sample_hz, config.discretization) != (self._config.sample_hz, self._config.discretization):
+            raise ValueError("sample_hz and discretization cannot change while running")
+        specs = block_specs(config)
+        return PreparedConfig(config, {name: block.prepare(specs[name]) for name, block in self._blocks.items()})
+
+    def reconfigure(self, config: "AssistConfig | PreparedConfig") -> None:
         """Apply a new configuration at a tick boundary, bumplessly.
 
-        Mode and gain changes need nothing more; ω_c, Q variant and plant changes retune every
-        section keeping its physical state. The sample rate and discretisation are fixed for
-        the controller's life.
+        Mode and gain changes need nothing more; ω_c, Q variant and plant changes re-place every
+        section's state (see `SectionCascade.retune`). The sample rate and discretisation are
+        fixed for the controller's life. Pass a `PreparedConfig` from `prepare` to keep the
+        tick cheap.
         """
         if self._pending:
             raise RuntimeError("reconfigure() between compute() and commit()")
-        if (config.sample_hz, config.discretization) != (self._config.sample_hz, self._config.discretization):
+        prepared = config if isinstance(config, PreparedConfig) else None
+        new_config = prepared.config if prepared else config
+        assert isinstance(new_config, AssistConfig)
+        if (new_config.sample_hz, new_config.discretization) != (self._config.sample_hz, self._config.discretization):
             raise ValueError("sample_hz and discretization cannot change while running")
-        if (config.plant, config.omega_c_hz, config.q_variant) != (
+        if (new_config.plant, new_config.omega_c_hz, new_config.q_variant) != (
             self._config.plant,
             self._config.omega_c_hz,
             self._config.q_variant,
         ):
-            specs = block_specs(config)
+            if prepared is None:
+                prepared = self.prepare(new_config)
             for name, block in self._blocks.items():
-                block.retune(specs[name])
-        self._config = config
+                block.retune(prepared.coefficients[name])
+        self._config = new_config
 
     def settle(self, theta_h_rad: float, motor_torque_nm: float = 0.0) -> None:
         """Put every block at rest for a handlebar held at θ_H (rad) under a constant T_M (N·m).

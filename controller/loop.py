@@ -11,6 +11,14 @@ Per tick (`LoopCore.tick`), after the runner has read a `SensorSample`:
     5. `AssistController.commit(T_M applied)` — the torque actually handed to the drive
        (0 N·m once the safe-state ramp is over)
 
+Configuration changes (`apply`) use `AssistController.reconfigure()`, and in addition the
+old controller is kept running in parallel for `blend_s` (default 0.2 s) while the law's
+output is cross-faded from old to new with a raised cosine. Both controllers are committed
+with the same applied torque, so both stay consistent with the plant. This hides the
+transient a retune leaves in the new controller's filters (with the nonlinear sim, a change
+of ω_c by even 0.001 Hz steps T̂_H by ~3 N·m without it) and makes mode switches smooth.
+A change during a fade keeps the old controller and restarts the fade.
+
 The safe state is latched: whatever caused it, only an explicit `reset()` leaves it, and a
 reset while the cause persists re-enters it on the same tick (before any torque is applied).
 Every entry is recorded as an `Event` {t, kind, cause, detail}.
@@ -18,6 +26,7 @@ Every entry is recorded as an `Event` {t, kind, cause, detail}.
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import time
@@ -181,6 +190,7 @@ class LoopCore:
         watchdog_s: a gap between ticks longer than this enters the safe state, s (None = off).
         heartbeat_timeout_s: client heartbeat lapse limit, s (None = not required).
         events: where events go (a new log if None).
+        blend_s: cross-fade time of a configuration change, s (0 = switch at once).
     """
 
     def __init__(
@@ -190,8 +200,12 @@ class LoopCore:
         watchdog_s: float | None = None,
         heartbeat_timeout_s: float | None = None,
         events: EventLog | None = None,
+        blend_s: float = 0.2,
     ) -> None:
         self.controller = AssistController(config)
+        self.blend_ticks = max(0, int(round(blend_s * config.sample_hz)))
+        self._fade_from: AssistController | None = None
+        self._fade_tick = 0
         self.limiter = TorqueLimiter(limits)
         self.safety = SafetyState()
         self.events = events if events is not None else EventLog()
@@ -214,7 +228,11 @@ class LoopCore:
 
     def apply(self, config: AssistConfig | None = None, limits: LimiterConfig | None = None) -> None:
         """New controller configuration (bumpless, `AssistController.reconfigure`) and/or limits."""
-        if config is not None:
+        if config is not None and config != self.controller.config:
+            if self.blend_ticks > 0 and self.controller.state_is_finite():
+                if self._fade_from is None:
+                    self._fade_from = copy.deepcopy(self.controller)
+                self._fade_tick = 0
             self.controller.reconfigure(config)
         if limits is not None:
             self.limiter.reconfigure(limits)
@@ -270,6 +288,13 @@ class LoopCore:
             out = self.controller.compute(theta_h, tau_in)
             command, estimate = out.motor_torque_cmd_nm, out.rider_torque_est_nm
             computed = True
+            fade_from = self._fade_from
+            if fade_from is not None:
+                old = fade_from.compute(theta_h, tau_in)
+                self._fade_tick += 1
+                alpha = 0.5 * (1.0 - math.cos(math.pi * min(self._fade_tick / self.blend_ticks, 1.0)))
+                command = old.motor_torque_cmd_nm + alpha * (command - old.motor_torque_cmd_nm)
+                estimate = old.rider_torque_est_nm + alpha * (estimate - old.rider_torque_est_nm)
             if not (math.isfinite(command) and math.isfinite(estimate)):
                 self._enter(SafeCause.NONFINITE, f"law output {command!r}, estimate {estimate!r}", t, st)
 
@@ -278,9 +303,15 @@ class LoopCore:
             self.saturated_ticks += 1
         if computed:
             self.controller.commit(limited.applied_nm)
+            fade_from = self._fade_from
+            if fade_from is not None:
+                fade_from.commit(limited.applied_nm)
+                if self._fade_tick >= self.blend_ticks or not fade_from.state_is_finite():
+                    self._fade_from = None
             if not self.controller.state_is_finite():
                 self._enter(SafeCause.NONFINITE, "controller state not finite; controller reset", t, st)
                 self.controller.reset()
+                self._fade_from = None
                 self.nonfinite_resets += 1
         self.ticks += 1
         safe = self.safety.latched

@@ -85,16 +85,70 @@ class SectionSpec:
         return self.b2 == 0.0
 
 
+@dataclass(frozen=True)
+class SectionCoefficients:
+    """A section discretised once: the stepping coefficients and the map to continuous state.
+
+    Built by `discretize_section`, off the control loop (it calls scipy); applying one to a
+    running section (`DiscreteSection.retune`) is then plain float arithmetic.
+
+    With the bilinear method the discrete state ξ relates to the continuous x by
+    x = M⁻¹(ξ + h·u), ξ = M·x − h·u, where M = I − ½T′A and h = ½T′B (T′ = T, or the
+    prewarped period); with ZOH, ξ = x.
+    """
+
+    spec: SectionSpec
+    method: DiscretizationMethod
+    a: tuple[float, float, float, float]
+    b: tuple[float, float]
+    c: tuple[float, float]
+    d: float
+    m: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 1.0)
+    m_inv: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 1.0)
+    h: tuple[float, float] = (0.0, 0.0)
+
+    def matrices(self) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+        return (
+            np.array(self.a).reshape(2, 2),
+            np.array(self.b).reshape(2, 1),
+            np.array(self.c).reshape(1, 2),
+            np.array([[self.d]]),
+        )
+
+
+def discretize_section(spec: SectionSpec, dt_s: float, method: DiscretizationMethod, prewarp: bool) -> SectionCoefficients:
+    """Discretise one section. With `prewarp` (bilinear only) Tustin is built with the period T′
+    for which s = jω_n maps exactly onto z = e^{jω_n·T}: T′ = 2·tan(ω_n·T/2)/ω_n."""
+    dt_map = dt_s
+    if method == "bilinear" and prewarp:
+        dt_map = 2.0 * math.tan(0.5 * spec.omega_rad_s * dt_s) / spec.omega_rad_s
+    A, B, C, D = spec.continuous()
+    Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, C, D), dt_map, method=method)
+    coef = dict(
+        spec=spec,
+        method=method,
+        a=tuple(float(v) for v in np.ravel(Ad)),
+        b=tuple(float(v) for v in np.ravel(Bd)),
+        c=tuple(float(v) for v in np.ravel(Cd)),
+        d=float(np.ravel(Dd)[0]),
+    )
+    if method == "bilinear":
+        M = np.eye(2) - 0.5 * dt_map * A
+        coef["m"] = tuple(float(v) for v in M.ravel())
+        coef["m_inv"] = tuple(float(v) for v in np.linalg.inv(M).ravel())
+        coef["h"] = tuple(float(v) for v in (0.5 * dt_map * B[:, 0]))
+    return SectionCoefficients(**coef)  # type: ignore[arg-type]
+
+
 class DiscreteSection:
     """A `SectionSpec` discretised at `dt_s`, stepped with Python floats.
 
     `output(u)` gives y(k) = C·ξ(k) + D·u(k) without touching the state;
-    `update(u)` advances ξ(k) → ξ(k+1). The discrete state ξ relates to the continuous
-    one x by x = (I − ½·T·A)⁻¹(ξ + ½·T·B·u) for the bilinear method and x = ξ for ZOH;
-    `SectionCascade.retune` uses that to place the state for new coefficients.
+    `update(u)` advances ξ(k) → ξ(k+1). `SectionCascade.retune` uses the coefficients'
+    map to continuous state to place the state for new coefficients.
     """
 
-    __slots__ = ("spec", "dt_s", "method", "prewarp", "a11", "a12", "a21", "a22", "b1", "b2", "c1", "c2", "d", "x1", "x2", "last_input")
+    __slots__ = ("coef", "dt_s", "method", "prewarp", "a11", "a12", "a21", "a22", "b1", "b2", "c1", "c2", "d", "x1", "x2", "last_input")
 
     def __init__(self, spec: SectionSpec, dt_s: float, method: DiscretizationMethod, prewarp: bool = False) -> None:
         self.dt_s = dt_s
@@ -103,29 +157,26 @@ class DiscreteSection:
         self.x1 = 0.0
         self.x2 = 0.0
         self.last_input = 0.0
-        self._set_spec(spec)
+        self._adopt(self.discretize(spec))
 
-    def _set_spec(self, spec: SectionSpec) -> None:
-        self.spec = spec
-        Ad, Bd, Cd, Dd = self.discrete_matrices(spec)
-        self.a11, self.a12, self.a21, self.a22 = (float(v) for v in Ad.ravel())
-        self.b1, self.b2 = (float(v) for v in Bd.ravel())
-        self.c1, self.c2 = (float(v) for v in Cd.ravel())
-        self.d = float(Dd[0, 0])
+    @property
+    def spec(self) -> SectionSpec:
+        return self.coef.spec
 
-    def discrete_matrices(self, spec: SectionSpec | None = None) -> tuple[Matrix, Matrix, Matrix, Matrix]:
-        """(Ad, Bd, Cd, Dd) of the section (this one's spec by default)."""
-        spec = spec or self.spec
-        Ad, Bd, Cd, Dd, _ = cont2discrete(spec.continuous(), self._tustin_dt(spec), method=self.method)
-        return np.asarray(Ad), np.asarray(Bd), np.asarray(Cd), np.asarray(Dd)
+    def discretize(self, spec: SectionSpec) -> SectionCoefficients:
+        """Coefficients for `spec` with this section's period, method and prewarping."""
+        return discretize_section(spec, self.dt_s, self.method, self.prewarp)
 
-    def _tustin_dt(self, spec: SectionSpec) -> float:
-        """The period the bilinear map is built with: T, or with prewarping the T′ for which
-        Tustin maps s = jω_n exactly onto z = e^{jω_n·T} (T′ = 2·tan(ω_n·T/2)/ω_n)."""
-        if self.method != "bilinear" or not self.prewarp:
-            return self.dt_s
-        half = 0.5 * spec.omega_rad_s * self.dt_s
-        return 2.0 * math.tan(half) / spec.omega_rad_s
+    def _adopt(self, coef: SectionCoefficients) -> None:
+        self.coef = coef
+        self.a11, self.a12, self.a21, self.a22 = coef.a
+        self.b1, self.b2 = coef.b
+        self.c1, self.c2 = coef.c
+        self.d = coef.d
+
+    def discrete_matrices(self) -> tuple[Matrix, Matrix, Matrix, Matrix]:
+        """(Ad, Bd, Cd, Dd) of the section as stepped."""
+        return self.coef.matrices()
 
     def output(self, u: float) -> float:
         return self.c1 * self.x1 + self.c2 * self.x2 + self.d * u
@@ -137,23 +188,21 @@ class DiscreteSection:
         self.last_input = u
 
     def _continuous_state(self, u: float) -> tuple[float, float]:
-        if self.method == "zoh":
+        c = self.coef
+        if c.method == "zoh":
             return self.x1, self.x2
-        A, B, _, _ = self.spec.continuous()
-        dt = self._tustin_dt(self.spec)
-        ima = np.eye(2) - 0.5 * dt * A
-        x = np.linalg.solve(ima, np.array([self.x1, self.x2]) + 0.5 * dt * B[:, 0] * u)
-        return float(x[0]), float(x[1])
+        v1, v2 = self.x1 + c.h[0] * u, self.x2 + c.h[1] * u
+        i11, i12, i21, i22 = c.m_inv
+        return i11 * v1 + i12 * v2, i21 * v1 + i22 * v2
 
     def _set_continuous_state(self, x1: float, x2: float, u: float) -> None:
-        if self.method == "zoh":
+        c = self.coef
+        if c.method == "zoh":
             self.x1, self.x2 = x1, x2
             return
-        A, B, _, _ = self.spec.continuous()
-        dt = self._tustin_dt(self.spec)
-        ima = np.eye(2) - 0.5 * dt * A
-        xi = ima @ np.array([x1, x2]) - 0.5 * dt * B[:, 0] * u
-        self.x1, self.x2 = float(xi[0]), float(xi[1])
+        m11, m12, m21, m22 = c.m
+        self.x1 = m11 * x1 + m12 * x2 - c.h[0] * u
+        self.x2 = m21 * x1 + m22 * x2 - c.h[1] * u
 
     def input_derivatives(self) -> tuple[float, float, float]:
         """(u, u̇, ü) of the input now, read off the state assuming quasi-static tracking.
@@ -173,9 +222,10 @@ class DiscreteSection:
         u_ddot = (m11 * (z - u_prev) - m21 * zdot) / det
         return u_prev + u_dot * T, u_dot, u_ddot
 
-    def set_quasi_steady(self, spec: SectionSpec, u: float, u_dot: float, u_ddot: float) -> None:
-        """Adopt `spec` with the state it has when tracking an input with these derivatives."""
-        self._set_spec(spec)
+    def set_quasi_steady(self, coef: SectionCoefficients, u: float, u_dot: float, u_ddot: float) -> None:
+        """Adopt `coef` with the state it has when tracking an input with these derivatives."""
+        self._adopt(coef)
+        spec = coef.spec
         w, a = spec.omega_rad_s, spec.damping
         z = u - (a / w) * u_dot + ((a * a - 1.0) / (w * w)) * u_ddot
         zdot = u_dot - (a / w) * u_ddot
@@ -255,8 +305,16 @@ class SectionCascade:
             u = y
         return u
 
-    def retune(self, specs: Sequence[SectionSpec]) -> None:
+    def prepare(self, specs: Sequence[SectionSpec]) -> list[SectionCoefficients]:
+        """Discretise new specs for this cascade (slow: scipy; do it off the control loop)."""
+        if len(specs) != len(self.sections):
+            raise ValueError("retune must keep the number of sections")
+        return [section.discretize(spec) for section, spec in zip(self.sections, specs)]
+
+    def retune(self, new: Sequence[SectionSpec] | Sequence[SectionCoefficients]) -> None:
         """New coefficients with the same structure, without a transient of the switch's making.
+
+        Accepts specs (discretised here) or coefficients from `prepare` (cheap: floats only).
 
         Keeping each section's (z, ż) would not do: a biproper section's output contains z̈,
         which for the same state differs between tunings by ω²·(lag difference), a kick of
@@ -266,14 +324,18 @@ class SectionCascade:
         passing (y, ẏ, ÿ) from its Taylor coefficients on to the next. What is lost is only
         free ringing the old filter still carried (e.g. of the lightly damped motor model).
         """
-        if len(specs) != len(self.sections):
+        if len(new) != len(self.sections):
             raise ValueError("retune must keep the number of sections")
-        if list(specs) == self.specs:
+        coefs = [c if isinstance(c, SectionCoefficients) else None for c in new]
+        if any(c is None for c in coefs):
+            coefs = self.prepare(new)  # type: ignore[arg-type]
+        if [c.spec for c in coefs] == self.specs:  # type: ignore[union-attr]
             return
         u, u_dot, u_ddot = self.sections[0].input_derivatives()
-        for section, spec in zip(self.sections, specs):
-            section.set_quasi_steady(spec, u, u_dot, u_ddot)
-            h0, h1, h2 = spec.taylor()
+        for section, coef in zip(self.sections, coefs):
+            assert coef is not None
+            section.set_quasi_steady(coef, u, u_dot, u_ddot)
+            h0, h1, h2 = coef.spec.taylor()
             u, u_dot, u_ddot = h0 * u + h1 * u_dot + h2 * u_ddot, h0 * u_dot + h1 * u_ddot, h0 * u_ddot
 
     def reset(self) -> None:
