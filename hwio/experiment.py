@@ -17,7 +17,11 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from controller.assist import AssistConfig, AssistController, AssistMode
+import numpy as np
+from scipy.linalg import expm
+
+from controller.assist import AssistConfig, AssistController, AssistMode, controller_state_space
+from controller.models import plant_state_space
 from hwio.base import BikeIO, SensorSample
 from hwio.sim import SimBike
 
@@ -95,12 +99,13 @@ def run_condition(
     omega_c_hz: float = 8.0,
     mode: AssistMode | str = AssistMode.DOB,
     clip_nm: float = 10.0,
+    proportional_gain: float = 1.0,
     **sim_knobs: Any,
 ) -> ConditionResult:
     """Run one of the paper's conditions on SimBike with the calibrated rider; see the module docstring."""
     mass_kg, assist_on = CONDITIONS[condition]
     bike = SimBike(mass_kg=mass_kg, rider_profile="alternating_30deg", **sim_knobs)
-    config = AssistConfig(omega_c_hz=omega_c_hz, mode=AssistMode(mode))
+    config = AssistConfig(omega_c_hz=omega_c_hz, mode=AssistMode(mode), proportional_gain=proportional_gain)
     controller = AssistController(config) if assist_on else None
     ticks = int(round(duration_s * config.sample_hz))
     with bike:
@@ -120,12 +125,50 @@ def run_condition(
     )
 
 
+def coupled_loop_pole_radius(config: AssistConfig, stiffness_nm_per_rad: float, damping_nms_per_rad: float) -> float:
+    """Largest |z| of the linearised loop: controller + loaded plant + a spring–damper on θ_H.
+
+    The spring–damper is the rider's impedance plus, while the contact patch sticks, the
+    tyre's torsional stiffness (T_H′ = −K·θ_H − B·θ̇_H). Above 1 the loop is unstable.
+    The plant is ZOH-discretised at the controller period; no friction, no saturation.
+    """
+    plant = config.plant
+    A, B, C, _ = plant_state_space(plant)
+    A = A.copy()
+    A[3, 2] -= stiffness_nm_per_rad / plant.loaded.inertia_kgm2
+    A[3, 3] -= damping_nms_per_rad / plant.loaded.inertia_kgm2
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n:] = A, B[:, :1]
+    E = expm(M * config.dt_s)
+    Ad, Bd = E[:n, :n], E[:n, n:]
+    Ac, Bc, Cc, Dc = controller_state_space(config)
+    theta = C[0]
+    torque_from_plant = Dc[0, 0] * theta  # T_M = Cc·x_c + Dc[θ]·θ_H (no feedthrough from T_M)
+    m = Ac.shape[0]
+    closed = np.zeros((n + m, n + m))
+    closed[:n, :n] = Ad + Bd @ torque_from_plant[None, :]
+    closed[:n, n:] = Bd @ Cc[0][None, :]
+    closed[n:, :n] = np.outer(Bc[:, 0], theta) + np.outer(Bc[:, 1], torque_from_plant)
+    closed[n:, n:] = Ac + np.outer(Bc[:, 1], Cc[0])
+    return float(max(abs(np.linalg.eigvals(closed))))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Reproduce the paper's three conditions on SimBike")
     parser.add_argument("--duration", type=float, default=12.0, help="simulated seconds per condition")
     parser.add_argument("--omega-c", type=float, nargs="+", default=[8.0], help="DOB cut-off(s), Hz")
     parser.add_argument("--mode", default="dob", choices=[m.value for m in AssistMode])
+    parser.add_argument("--rider-stability", action="store_true", help="print the linearised rider/tyre-coupled pole radii instead")
     args = parser.parse_args(argv)
+    if args.rider_stability:
+        couplings = [(20.0, 6.0, "rider alone (patch sliding)"), (60.0, 6.0, "rider + stuck tyre k_t 40"), (60.0, 4.0, "stiffer rider"), (60.0, 15.0, "very damped")]
+        print("ω_c Hz  " + "  ".join(f"K{k:.0f} B{b:.0f}" for k, b, _ in couplings))
+        for omega_c in args.omega_c:
+            config = AssistConfig(omega_c_hz=omega_c, mode=AssistMode(args.mode))
+            radii = [coupled_loop_pole_radius(config, k, b) for k, b, _ in couplings]
+            print(f"{omega_c:6.1f}  " + "  ".join(f"{r:.5f}" for r in radii))
+        return
     print("cond  ω_c Hz  mode      min     max    p01    p99   |T_M|max  |θ|max°   paper")
     for omega_c in args.omega_c:
         for condition in CONDITIONS:

@@ -23,8 +23,19 @@ contact patch (it raises N_f, hence scrub). The DOB cannot remove T_ℓ — it i
 what the rider would feel on an unloaded bike too — so this choice decides whether
 condition 3 of the paper can come back to condition 1 (see docs/hwio.md).
 
+**Roll** (for the IMU, and for T_lean): the rider keeps the bike balanced, so the lean
+follows the steady-turn balance lean of the current steer angle through a first-order lag
+τ (the rider's balancing response), around the static lean:
+
+    φ_bal = atan(v²·δ / (g·b)),  δ = θ_H·cos λ      (steer angle at the ground)
+    τ·φ̇ = φ_static + φ_bal − φ
+
+with wheelbase b and steering-axis tilt λ. At standstill φ = φ_static; in a slalom at
+walking speed (1.5 m/s, ±20° of handlebar) it gives a few degrees of roll. This is a
+kinematic balance model, not the unstable inverted-pendulum roll of a real bicycle.
+
 Omitted (documented, not modelled): wheel flop, gyroscopic and self-aligning torques at
-speed, and a dynamic roll (the bike's lean is held at `static_roll_rad`).
+speed, and the capsize/weave dynamics of the roll.
 """
 
 from __future__ import annotations
@@ -51,6 +62,9 @@ class GroundParams:
         static_roll_rad: lean φ the bike is held at, rad (left positive).
         load_on_tyre_fraction: share of the front-seat weight on the front contact patch, 0…1.
         load_lever_m: distance of the front-seat load ahead of the steering axis, m.
+        wheelbase_m: b, m.
+        steering_axis_tilt_deg: λ, the steering axis from vertical, degrees.
+        roll_time_constant_s: τ of the rider's balancing, s.
     """
 
     front_normal_force_n: float = 300.0
@@ -62,6 +76,9 @@ class GroundParams:
     static_roll_rad: float = 0.0
     load_on_tyre_fraction: float = 0.0
     load_lever_m: float = LOAD_RADIUS_M
+    wheelbase_m: float = 1.1
+    steering_axis_tilt_deg: float = 20.0
+    roll_time_constant_s: float = 0.3
 
     def __post_init__(self) -> None:
         checks = {
@@ -74,6 +91,9 @@ class GroundParams:
             "static_roll_rad": (-0.5, 0.5),
             "load_on_tyre_fraction": (0.0, 1.0),
             "load_lever_m": (0.0, 1.0),
+            "wheelbase_m": (0.3, 3.0),
+            "steering_axis_tilt_deg": (0.0, 45.0),
+            "roll_time_constant_s": (0.01, 10.0),
         }
         for name, (low, high) in checks.items():
             value = getattr(self, name)
@@ -88,10 +108,15 @@ class GroundParams:
         """T_scrub: the torque at which the contact patch slides, N·m."""
         return self.scrub_lever_m * self.normal_force_n(load_mass_kg) / (1.0 + self.speed_m_s / self.scrub_speed_ref_m_s)
 
-    def lean_torque_nm(self, load_mass_kg: float) -> float:
-        """T_lean: gravity steering the bar into the lean, N·m (positive = counter-clockwise)."""
+    def lean_torque_nm(self, load_mass_kg: float, roll_rad: float) -> float:
+        """T_lean at lean φ = roll_rad: gravity steering the bar into the lean, N·m (CCW positive)."""
         lever = self.normal_force_n(load_mass_kg) * self.trail_m + load_mass_kg * GRAVITY_M_S2 * self.load_lever_m
-        return lever * math.sin(self.static_roll_rad)
+        return lever * math.sin(roll_rad)
+
+    def balance_roll_rad(self, handlebar_rad: float) -> float:
+        """φ_static + φ_bal: the lean the rider steers towards at this handlebar angle, rad."""
+        steer = handlebar_rad * math.cos(math.radians(self.steering_axis_tilt_deg))
+        return self.static_roll_rad + math.atan(self.speed_m_s**2 * steer / (GRAVITY_M_S2 * self.wheelbase_m))
 
 
 class TyreScrub:

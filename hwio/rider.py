@@ -21,6 +21,12 @@ Profiles (`PROFILES`) give θ_ref(t) (rad) and its rate ω_ref(t) (rad/s):
     chirp              linear chirp f0 → f1 over a duration, then repeats
     step               0 until t_step, then a constant angle
     recorded           a CSV of (t_s, theta_deg) samples, linearly interpolated
+
+and one open-loop torque rider (`TORQUE_PROFILES`), who applies a torque whatever the bar
+does — the input of the paper's Section V-B simulation, used to check SimBike against the
+linear model:
+
+    torque_sine        T_H = A·sin(2π f t), faded in over ramp_s (controller.linear_sim's default)
 """
 
 from __future__ import annotations
@@ -178,6 +184,20 @@ def recorded_profile(path: str) -> ProfileFn:
     return profile
 
 
+TorqueFn = Callable[[float], float]
+"""t (s) → T_H (N·m)."""
+
+
+def torque_sine_profile(amplitude_nm: float = 0.02, freq_hz: float = 0.2, ramp_s: float = 5.0) -> TorqueFn:
+    """T_H = A·sin(2π f t), N·m, faded in linearly over ramp_s (as controller.linear_sim.sine_torque)."""
+    amp = _finite("amplitude_nm", amplitude_nm, -50.0, 50.0)
+    w = 2.0 * math.pi * _finite("freq_hz", freq_hz, 0.0, 50.0)
+    ramp = _finite("ramp_s", ramp_s, 0.0, 3600.0)
+    return lambda t: amp * (min(t / ramp, 1.0) if ramp > 0.0 else 1.0) * math.sin(w * t)
+
+
+TORQUE_PROFILES: dict[str, Callable[..., TorqueFn]] = {"torque_sine": torque_sine_profile}
+
 PROFILES: dict[str, Callable[..., ProfileFn]] = {
     "hold": hold_profile,
     "alternating_30deg": alternating_profile,
@@ -189,11 +209,11 @@ PROFILES: dict[str, Callable[..., ProfileFn]] = {
 
 
 def make_profile(name: str, params: Mapping[str, Any] | None = None) -> ProfileFn:
-    """Build a profile by name; ValueError names the bad profile or parameter."""
+    """Build an aim profile by name; ValueError names the bad profile or parameter."""
     try:
         factory = PROFILES[name]
     except KeyError:
-        raise ValueError(f"unknown rider profile {name!r}; known: {sorted(PROFILES)}") from None
+        raise ValueError(f"unknown rider profile {name!r}; known: {sorted(PROFILES | TORQUE_PROFILES)}") from None
     try:
         return factory(**dict(params or {}))
     except TypeError as exc:
@@ -224,3 +244,35 @@ class RiderImpedance:
         t = self.stiffness_nm_per_rad * (theta_ref - theta) + self.damping_nms_per_rad * (omega_ref - omega)
         limit = self.max_torque_nm
         return limit if t > limit else (-limit if t < -limit else t)
+
+
+class Rider:
+    """The simulated rider as the sim sees it: T_H at (t, θ_H, ω_H), and the aim if there is one.
+
+    An aim profile is tracked through the impedance; a torque profile is applied as is.
+    """
+
+    def __init__(self, name: str, params: Mapping[str, Any] | None, impedance: RiderImpedance) -> None:
+        self.name = name
+        self.impedance = impedance
+        self._torque_fn: TorqueFn | None = None
+        self._profile: ProfileFn | None = None
+        if name in TORQUE_PROFILES:
+            try:
+                self._torque_fn = TORQUE_PROFILES[name](**dict(params or {}))
+            except TypeError as exc:
+                raise ValueError(f"bad parameters for rider profile {name!r}: {exc}") from None
+        else:
+            self._profile = make_profile(name, params)
+
+    def torque(self, t_s: float, theta_rad: float, omega_rad_s: float) -> float:
+        """T_H, N·m, at time t_s with the handlebar at θ_H (rad), ω_H (rad/s)."""
+        if self._profile is not None:
+            theta_ref, omega_ref = self._profile(t_s)
+            return self.impedance.torque(theta_ref, omega_ref, theta_rad, omega_rad_s)
+        assert self._torque_fn is not None
+        return self._torque_fn(t_s)
+
+    def aim_rad(self, t_s: float) -> float | None:
+        """θ_ref, rad (None for an open-loop torque rider, who aims at nothing)."""
+        return self._profile(t_s)[0] if self._profile is not None else None

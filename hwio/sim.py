@@ -45,7 +45,7 @@ from controller.params import (
 )
 from hwio.base import BackendCounters, BikeIO, Health, SensorSample
 from hwio.ground import GroundParams, TyreScrub
-from hwio.rider import ProfileFn, RiderImpedance, make_profile
+from hwio.rider import Rider, RiderImpedance
 
 TWO_PI = 2.0 * math.pi
 STICK_WINDOW_RAD_S = 1e-5
@@ -94,7 +94,7 @@ class SimConfig:
     Attributes:
         mass_kg: front-seat load, kg (0…40).
         spring: "A" or "B" (stiffness from `controller.params`).
-        rider_profile: name in `hwio.rider.PROFILES`.
+        rider_profile: name in `hwio.rider.PROFILES` (an aim) or `TORQUE_PROFILES` (open-loop torque).
         rider_params: keyword parameters of that profile.
         rider: the rider's impedance (gains, torque limit).
         ground: T_ℓ parameters.
@@ -126,7 +126,7 @@ class SimConfig:
         except ValueError:
             raise ValueError(f"spring must be 'A' or 'B', got {self.spring!r}") from None
         object.__setattr__(self, "rider_params", dict(self.rider_params))
-        make_profile(self.rider_profile, self.rider_params)  # validates name and parameters
+        Rider(self.rider_profile, self.rider_params, self.rider)  # validates name and parameters
         if not (math.isfinite(self.stiction_ratio) and 1.0 <= self.stiction_ratio <= 3.0):
             raise ValueError(f"stiction_ratio must be within 1…3, got {self.stiction_ratio!r}")
         if not (math.isfinite(self.dry_friction_scale) and 0.0 <= self.dry_friction_scale <= 10.0):
@@ -205,8 +205,9 @@ class SimTruth:
         rider_torque_nm: T_H the rider applies at t_k, N·m.
         ground_torque_nm: T_ℓ at t_k, N·m.
         motor_torque_nm: T_M being applied (after the drive's own clip), N·m.
-        theta_ref_rad: the rider's aim, rad.
+        theta_ref_rad: the rider's aim, rad (None for an open-loop torque rider).
         tyre_twist_rad: the contact-patch twist δ, rad.
+        roll_rad, roll_rate_rad_s: bike lean (left positive), rad and rad/s.
     """
 
     t_s: float
@@ -217,8 +218,10 @@ class SimTruth:
     rider_torque_nm: float
     ground_torque_nm: float
     motor_torque_nm: float
-    theta_ref_rad: float
+    theta_ref_rad: float | None
     tyre_twist_rad: float
+    roll_rad: float
+    roll_rate_rad_s: float
 
 
 def _friction_step(omega: float, force: float, inertia: float, coulomb: float, static: float, h: float) -> float:
@@ -253,11 +256,13 @@ class SimBike(BikeIO):
         self._theta_h = self._omega_h = self._theta_m = self._omega_m = 0.0
         self._motor_cmd_nm = 0.0
         self._scrub = TyreScrub(1.0, 1.0)
+        self._roll_rate = 0.0
         self._started = False
         self._closed = False
         self._counters = BackendCounters(extra={"ticks": 0, "writes": 0, "nonfinite_commands": 0})
         self._previous_measurement: tuple[float, float, float] | None = None
         self._apply(self._config, reseed=True)
+        self._roll = self._config.ground.static_roll_rad  # the bike starts balanced at its static lean
 
     # --- configuration -------------------------------------------------------------------
 
@@ -268,8 +273,9 @@ class SimBike(BikeIO):
         self._k = config.spring_stiffness_nm_per_rad
         ground = config.ground
         self._scrub.set_limits(ground.tyre_torsional_stiffness_nm_per_rad, ground.scrub_limit_nm(config.mass_kg))
-        self._lean_torque_nm = ground.lean_torque_nm(config.mass_kg)
-        self._profile: ProfileFn = make_profile(config.rider_profile, config.rider_params)
+        self._ground = ground
+        self._lean_per_sin_roll_nm = ground.lean_torque_nm(config.mass_kg, math.pi / 2)
+        self._rider = Rider(config.rider_profile, config.rider_params, config.rider)
         if reseed or config.sensors.seed != self._config.sensors.seed:
             self._rng = random.Random(config.sensors.seed)
         self._config = config
@@ -331,7 +337,6 @@ class SimBike(BikeIO):
 
     @property
     def truth(self) -> SimTruth:
-        theta_ref, _ = self._profile(self._t_s)
         return SimTruth(
             t_s=self._t_s,
             theta_h_rad=self._theta_h,
@@ -339,10 +344,12 @@ class SimBike(BikeIO):
             theta_m_rad=self._theta_m,
             omega_m_rad_s=self._omega_m,
             rider_torque_nm=self._rider_torque(self._t_s),
-            ground_torque_nm=self._scrub.torque_nm - self._lean_torque_nm,
+            ground_torque_nm=self._scrub.torque_nm - self._lean_per_sin_roll_nm * math.sin(self._roll),
             motor_torque_nm=self._motor_cmd_nm,
-            theta_ref_rad=theta_ref,
+            theta_ref_rad=self._rider.aim_rad(self._t_s),
             tyre_twist_rad=self._scrub.twist_rad,
+            roll_rad=self._roll,
+            roll_rate_rad_s=self._roll_rate,
         )
 
     def set_state(
@@ -356,8 +363,7 @@ class SimBike(BikeIO):
     # --- internals -----------------------------------------------------------------------
 
     def _rider_torque(self, t_s: float) -> float:
-        theta_ref, omega_ref = self._profile(t_s)
-        return self._config.rider.torque(theta_ref, omega_ref, self._theta_h, self._omega_h)
+        return self._rider.torque(t_s, self._theta_h, self._omega_h)
 
     def _advance(self, period_s: float) -> None:
         cfg = self._config
@@ -368,31 +374,38 @@ class SimBike(BikeIO):
         jm, cm, fm = self._motor.inertia_kgm2, self._motor.viscous_nms_per_rad, self._motor.coulomb_nm
         fh, fm = fh * cfg.dry_friction_scale, fm * cfg.dry_friction_scale
         fh_static, fm_static = fh * cfg.stiction_ratio, fm * cfg.stiction_ratio
-        rider = cfg.rider
-        profile = self._profile
+        rider_torque = self._rider.torque
         scrub = self._scrub
-        lean = self._lean_torque_nm
+        lean_per_sin = self._lean_per_sin_roll_nm
+        ground = self._ground
+        tau_roll = ground.roll_time_constant_s
+        roll = self._roll
+        roll_rate = self._roll_rate
         t_m = self._motor_cmd_nm
         th, wh, tm, wm = self._theta_h, self._omega_h, self._theta_m, self._omega_m
         t0 = self._t_s
         for i in range(n):
-            theta_ref, omega_ref = profile(t0 + i * h)
-            t_h = rider.torque(theta_ref, omega_ref, th, wh)
+            t_h = rider_torque(t0 + i * h, th, wh)
             spring = k * (tm - th)
-            force_h = t_h + spring - ch * wh - scrub.torque_nm + lean
+            force_h = t_h + spring - ch * wh - scrub.torque_nm + lean_per_sin * math.sin(roll)
             force_m = t_m - spring - cm * wm
             wh = _friction_step(wh, force_h, jh, fh, fh_static, h)
             wm = _friction_step(wm, force_m, jm, fm, fm_static, h)
             th += h * wh
             tm += h * wm
             scrub.advance(wh, h)
+            roll_rate = (ground.balance_roll_rad(th) - roll) / tau_roll
+            roll += h * roll_rate
         self._theta_h, self._omega_h, self._theta_m, self._omega_m = th, wh, tm, wm
+        self._roll, self._roll_rate = roll, roll_rate
 
     def _measure(self) -> tuple[float, float, float]:
         sensors = self._config.sensors
         per_count = TWO_PI / sensors.encoder_counts_per_rev
-        theta_h = round(self._theta_h / per_count) * per_count
-        theta_m = round(self._theta_m / per_count) * per_count
+        theta_h, theta_m = self._theta_h, self._theta_m
+        if math.isfinite(theta_h) and math.isfinite(theta_m):  # round() of NaN/inf would raise
+            theta_h = round(theta_h / per_count) * per_count
+            theta_m = round(theta_m / per_count) * per_count
         torque = self._rider_torque(self._t_s) + sensors.torque_offset_nm
         if sensors.torque_noise_nm > 0.0:
             torque += self._rng.gauss(0.0, sensors.torque_noise_nm)
@@ -410,14 +423,13 @@ class SimBike(BikeIO):
         health, detail = Health.OK, ""
         if not all(math.isfinite(v) for v in (self._theta_h, self._omega_h, self._theta_m, self._omega_m)):
             health, detail = Health.IMPLAUSIBLE, "simulation state is not finite"
-        roll = self._config.ground.static_roll_rad
         return SensorSample(
             t_s=self._t_s,
             theta_h_rad=theta_h,
             theta_m_rad=theta_m,
             rider_torque_nm=torque,
-            roll_rad=roll,  # the model holds the bike at its static lean (no roll dynamics)
-            roll_rate_rad_s=0.0,
+            roll_rad=self._roll,  # the balance-lean model of hwio.ground (exact: an ideal IMU)
+            roll_rate_rad_s=self._roll_rate,
             age_s=age,
             health=health,
             detail=detail,
