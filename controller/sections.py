@@ -222,15 +222,33 @@ class DiscreteSection:
         u_ddot = (m11 * (z - u_prev) - m21 * zdot) / det
         return u_prev + u_dot * T, u_dot, u_ddot
 
-    def set_quasi_steady(self, coef: SectionCoefficients, u: float, u_dot: float, u_ddot: float) -> None:
-        """Adopt `coef` with the state it has when tracking an input with these derivatives."""
-        self._adopt(coef)
-        spec = coef.spec
+    @staticmethod
+    def quasi_steady_state(spec: SectionSpec, u: float, u_dot: float, u_ddot: float) -> tuple[float, float]:
+        """(z, ż) of `spec` tracking an input with these derivatives (series of 1/(s̃² + a·s̃ + 1))."""
         w, a = spec.omega_rad_s, spec.damping
-        z = u - (a / w) * u_dot + ((a * a - 1.0) / (w * w)) * u_ddot
-        zdot = u_dot - (a / w) * u_ddot
-        self._set_continuous_state(z, zdot / w, u)
-        self.last_input = u
+        return u - (a / w) * u_dot + ((a * a - 1.0) / (w * w)) * u_ddot, u_dot - (a / w) * u_ddot
+
+    def move_quasi_steady(
+        self, coef: SectionCoefficients, old_input: tuple[float, float, float], new_input: tuple[float, float, float]
+    ) -> None:
+        """Adopt `coef`, moving the state by the change of its quasi-static part only.
+
+        The old state = quasi-static part (old spec, old input) + a transient; the new state is
+        the quasi-static part for the new spec and input plus the same transient. So a tiny
+        retune moves the state by a tiny amount, and whatever the filter was ringing with is
+        kept rather than discarded.
+        """
+        old_spec = self.coef.spec
+        z, zdot_scaled = self._continuous_state(self.last_input)
+        zdot = zdot_scaled * old_spec.omega_rad_s
+        z_old_qs, zdot_old_qs = self.quasi_steady_state(old_spec, *old_input)
+        z_new_qs, zdot_new_qs = self.quasi_steady_state(coef.spec, *new_input)
+        u_now = new_input[0]
+        self._adopt(coef)
+        z_new = z + (z_new_qs - z_old_qs)
+        zdot_new = zdot + (zdot_new_qs - zdot_old_qs)
+        self._set_continuous_state(z_new, zdot_new / coef.spec.omega_rad_s, u_now)
+        self.last_input = u_now
 
     def reset(self) -> None:
         self.x1 = self.x2 = self.last_input = 0.0
@@ -319,10 +337,10 @@ class SectionCascade:
         Keeping each section's (z, ż) would not do: a biproper section's output contains z̈,
         which for the same state differs between tunings by ω²·(lag difference), a kick of
         several N·m, and a changed gain leaves every downstream state scaled for the old one.
-        Instead the input's local derivatives (u, u̇, ü) are read off the first section, and
-        each new section is put where it would be tracking that input quasi-statically,
-        passing (y, ẏ, ÿ) from its Taylor coefficients on to the next. What is lost is only
-        free ringing the old filter still carried (e.g. of the lightly damped motor model).
+        Instead the input's local derivatives (u, u̇, ü) are read off the first section; each
+        section's quasi-static part (where it would sit tracking that input) is moved from the
+        old filter's to the new one's, passing (y, ẏ, ÿ) on through the Taylor coefficients,
+        and its transient part (whatever it was ringing with) is kept as it was.
         """
         if len(new) != len(self.sections):
             raise ValueError("retune must keep the number of sections")
@@ -331,12 +349,13 @@ class SectionCascade:
             coefs = self.prepare(new)  # type: ignore[arg-type]
         if [c.spec for c in coefs] == self.specs:  # type: ignore[union-attr]
             return
-        u, u_dot, u_ddot = self.sections[0].input_derivatives()
+        old_in = new_in = self.sections[0].input_derivatives()
         for section, coef in zip(self.sections, coefs):
             assert coef is not None
-            section.set_quasi_steady(coef, u, u_dot, u_ddot)
-            h0, h1, h2 = coef.spec.taylor()
-            u, u_dot, u_ddot = h0 * u + h1 * u_dot + h2 * u_ddot, h0 * u_dot + h1 * u_ddot, h0 * u_ddot
+            old_spec = section.spec
+            section.move_quasi_steady(coef, old_in, new_in)
+            old_in = _through(old_spec, old_in)
+            new_in = _through(coef.spec, new_in)
 
     def reset(self) -> None:
         for section in self.sections:
@@ -361,6 +380,13 @@ class SectionCascade:
         for section in self.sections:
             out = out * section.spec.response(s)
         return out
+
+
+def _through(spec: SectionSpec, derivs: tuple[float, float, float]) -> tuple[float, float, float]:
+    """(y, ẏ, ÿ) of a section's quasi-static output for input derivatives (u, u̇, ü)."""
+    h0, h1, h2 = spec.taylor()
+    u, u_dot, u_ddot = derivs
+    return h0 * u + h1 * u_dot + h2 * u_ddot, h0 * u_dot + h1 * u_ddot, h0 * u_ddot
 
 
 def series(blocks: Sequence[tuple[Matrix, Matrix, Matrix, Matrix]]) -> tuple[Matrix, Matrix, Matrix, Matrix]:

@@ -190,3 +190,32 @@ def test_contract_violations_are_refused() -> None:
 def test_bad_configuration_is_rejected(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         AssistConfig(**kwargs)
+
+
+@pytest.mark.parametrize("new_fc", [8.001, 8.5])
+def test_small_retune_moves_nothing_even_with_transients_in_the_filters(new_fc: float) -> None:
+    """Rough input (white rider torque, so every filter carries transients): a small change of
+    ω_c may only move the outputs by about what the change itself implies; re-placing whole
+    states at their quasi-static values would discard those transients and jump."""
+    config = AssistConfig(omega_c_hz=8.0, mode=AssistMode.OFF)
+    controller = AssistController(config)
+    rng = np.random.default_rng(5)
+    from controller.linear_sim import _zoh
+    from controller.models import plant_state_space
+
+    Ap, Bp, Cp, _ = plant_state_space(config.plant)
+    Ad, Bd = _zoh(Ap, Bp, config.dt_s)
+    x = np.zeros(4)
+    estimates = []
+    switch_k = 3000
+    for k in range(switch_k + 50):
+        if k == switch_k:
+            controller.reconfigure(AssistConfig(omega_c_hz=new_fc, mode=AssistMode.OFF))
+        torque = 0.5 * rng.standard_normal()
+        theta = float(Cp[0] @ x)
+        estimates.append(controller.compute(theta, torque).rider_torque_est_nm)
+        controller.commit(0.0)
+        x = Ad @ x + Bd @ np.array([0.0, torque])
+    steps = np.abs(np.diff(estimates))
+    normal = np.max(steps[switch_k - 500 : switch_k - 1])
+    assert steps[switch_k - 1] < 1.5 * normal
