@@ -11,13 +11,10 @@ Per tick (`LoopCore.tick`), after the runner has read a `SensorSample`:
     5. `AssistController.commit(T_M applied)` — the torque actually handed to the drive
        (0 N·m once the safe-state ramp is over)
 
-Configuration changes (`apply`) use `AssistController.reconfigure()`, and in addition the
-old controller is kept running in parallel for `blend_s` (default 0.2 s) while the law's
-output is cross-faded from old to new with a raised cosine. Both controllers are committed
-with the same applied torque, so both stay consistent with the plant. This hides the
-transient a retune leaves in the new controller's filters (with the nonlinear sim, a change
-of ω_c by even 0.001 Hz steps T̂_H by ~3 N·m without it) and makes mode switches smooth.
-A change during a fade keeps the old controller and restarts the fade.
+Configuration changes (`apply`) use `AssistController.reconfigure()`, which is bumpless by
+itself (every filter runs in every mode; a retune moves only the filters' quasi-static part).
+The filters are settled on the first sample (and after a non-finite reset), so a handlebar
+that is not at 0 rad when the loop starts does not look like a step.
 
 The safe state is latched: whatever caused it, only an explicit `reset()` leaves it, and a
 reset while the cause persists re-enters it on the same tick (before any torque is applied).
@@ -26,7 +23,6 @@ Every entry is recorded as an `Event` {t, kind, cause, detail}.
 
 from __future__ import annotations
 
-import copy
 import math
 import threading
 import time
@@ -35,7 +31,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Callable
 
-from controller.assist import AssistConfig, AssistController
+from controller.assist import AssistConfig, AssistController, PreparedConfig
 from controller.limiter import LimiterConfig, TorqueLimiter
 from hwio.base import Health, SensorSample
 
@@ -190,7 +186,6 @@ class LoopCore:
         watchdog_s: a gap between ticks longer than this enters the safe state, s (None = off).
         heartbeat_timeout_s: client heartbeat lapse limit, s (None = not required).
         events: where events go (a new log if None).
-        blend_s: cross-fade time of a configuration change, s (0 = switch at once).
     """
 
     def __init__(
@@ -200,12 +195,9 @@ class LoopCore:
         watchdog_s: float | None = None,
         heartbeat_timeout_s: float | None = None,
         events: EventLog | None = None,
-        blend_s: float = 0.2,
     ) -> None:
         self.controller = AssistController(config)
-        self.blend_ticks = max(0, int(round(blend_s * config.sample_hz)))
-        self._fade_from: AssistController | None = None
-        self._fade_tick = 0
+        self._needs_settle = True
         self.limiter = TorqueLimiter(limits)
         self.safety = SafetyState()
         self.events = events if events is not None else EventLog()
@@ -226,13 +218,13 @@ class LoopCore:
 
     # --- changes, applied by the runner at a tick boundary -------------------------------
 
-    def apply(self, config: AssistConfig | None = None, limits: LimiterConfig | None = None) -> None:
-        """New controller configuration (bumpless, `AssistController.reconfigure`) and/or limits."""
-        if config is not None and config != self.controller.config:
-            if self.blend_ticks > 0 and self.controller.state_is_finite():
-                if self._fade_from is None:
-                    self._fade_from = copy.deepcopy(self.controller)
-                self._fade_tick = 0
+    def apply(self, config: AssistConfig | PreparedConfig | None = None, limits: LimiterConfig | None = None) -> None:
+        """New controller configuration (bumpless, `AssistController.reconfigure`) and/or limits.
+
+        Pass a `PreparedConfig` (`self.controller.prepare(cfg)`, done off the loop) to keep this cheap.
+        """
+        target = config.config if isinstance(config, PreparedConfig) else config
+        if config is not None and target != self.controller.config:
             self.controller.reconfigure(config)
         if limits is not None:
             self.limiter.reconfigure(limits)
@@ -285,16 +277,12 @@ class LoopCore:
         if sample is not None and math.isfinite(theta_h):
             tau = sample.rider_torque_nm
             tau_in = tau if tau is not None and math.isfinite(tau) else 0.0
+            if self._needs_settle:
+                self.controller.settle(theta_h, self.limiter.last_applied_nm)
+                self._needs_settle = False
             out = self.controller.compute(theta_h, tau_in)
             command, estimate = out.motor_torque_cmd_nm, out.rider_torque_est_nm
             computed = True
-            fade_from = self._fade_from
-            if fade_from is not None:
-                old = fade_from.compute(theta_h, tau_in)
-                self._fade_tick += 1
-                alpha = 0.5 * (1.0 - math.cos(math.pi * min(self._fade_tick / self.blend_ticks, 1.0)))
-                command = old.motor_torque_cmd_nm + alpha * (command - old.motor_torque_cmd_nm)
-                estimate = old.rider_torque_est_nm + alpha * (estimate - old.rider_torque_est_nm)
             if not (math.isfinite(command) and math.isfinite(estimate)):
                 self._enter(SafeCause.NONFINITE, f"law output {command!r}, estimate {estimate!r}", t, st)
 
@@ -303,15 +291,10 @@ class LoopCore:
             self.saturated_ticks += 1
         if computed:
             self.controller.commit(limited.applied_nm)
-            fade_from = self._fade_from
-            if fade_from is not None:
-                fade_from.commit(limited.applied_nm)
-                if self._fade_tick >= self.blend_ticks or not fade_from.state_is_finite():
-                    self._fade_from = None
             if not self.controller.state_is_finite():
                 self._enter(SafeCause.NONFINITE, "controller state not finite; controller reset", t, st)
                 self.controller.reset()
-                self._fade_from = None
+                self._needs_settle = True
                 self.nonfinite_resets += 1
         self.ticks += 1
         safe = self.safety.latched

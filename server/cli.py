@@ -32,6 +32,7 @@ def _add_serve(sub: Any) -> None:
     p.add_argument("--free-run", action="store_true", default=None, help="sim only: run as fast as possible")
     p.add_argument("--heartbeat-timeout", type=float, default=None, dest="heartbeat_timeout_s",
                    help="require a client heartbeat (POST /api/heartbeat) at least this often, s")
+    p.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority 1-99 for the loop thread (needs CAP_SYS_NICE)")
     p.add_argument("--log-level", default="info", help="uvicorn log level")
 
 
@@ -57,6 +58,7 @@ def serve(args: argparse.Namespace) -> int:
             "sample_hz": args.sample_hz,
             "free_run": args.free_run,
             "heartbeat_timeout_s": args.heartbeat_timeout_s,
+            "rt_priority": args.rt_priority,
         }.items()
         if value is not None
     }

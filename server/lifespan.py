@@ -71,6 +71,7 @@ def build_runner(settings: Settings, backend: BikeIO) -> LoopRunner:
         heartbeat_timeout_s=settings.heartbeat_timeout_s,
         telemetry_capacity=settings.telemetry_capacity,
         start_in_safe_state=settings.start_in_safe_state,
+        rt_priority=settings.rt_priority,
     )
 
 

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import queue
 import sys
 import threading
@@ -57,12 +58,12 @@ from enum import Enum
 from typing import Any, Callable
 
 from controller.analysis import PoleReport, stability
-from controller.assist import AssistConfig, AssistMode
+from controller.assist import AssistConfig, AssistMode, PreparedConfig
 from controller.limiter import LimiterConfig
 from controller.loop import Event, EventLog, LoopCore, SafeCause, TickInputs
 from controller.params import SpringType
 from controller.qfilter import QVariant
-from controller.telemetry import FIELDS, TelemetryRing
+from controller.telemetry import TelemetryRing
 from controller.timing import LoopTiming
 from hwio.base import BikeIO
 
@@ -218,7 +219,7 @@ def _plain(value: Any) -> Any:
 
 @dataclass(frozen=True)
 class _ConfigChange:
-    config: AssistConfig
+    config: AssistConfig | PreparedConfig
     limits: LimiterConfig
 
 
@@ -255,10 +256,13 @@ class LoopRunner:
         limits: initial torque-limiter configuration.
         backend_name: "sim" / "can" (reported in the status).
         free_run: run as fast as possible (only honoured when the backend is paced by simulation).
-        watchdog_s: tick-gap watchdog, s (None = off; never applied when free-running).
+        watchdog_s: tick-gap watchdog, s (None = off; not applied to a backend paced by simulation,
+            whose time stands still while the loop stalls).
         heartbeat_timeout_s: client heartbeat lapse limit, s (None = not required).
         telemetry_capacity: rows in the telemetry ring.
         start_in_safe_state: latch the safe state before the first tick (needs reset()).
+        rt_priority: SCHED_FIFO priority (1…99) for the loop thread, None = normal scheduling.
+            Needs CAP_SYS_NICE; if refused, an event says so and the loop runs normally.
     """
 
     def __init__(
@@ -273,8 +277,10 @@ class LoopRunner:
         heartbeat_timeout_s: float | None = None,
         telemetry_capacity: int = 20_000,
         start_in_safe_state: bool = False,
+        rt_priority: int | None = None,
     ) -> None:
         self.backend = backend
+        self.rt_priority = rt_priority
         self.backend_name = backend_name or getattr(backend, "name", type(backend).__name__)
         self.free_run = bool(free_run and backend.paced_by_simulation)
         self.period_s = 1.0 / config.sample_hz
@@ -285,17 +291,24 @@ class LoopRunner:
         self._core = LoopCore(
             config,
             limits,
-            watchdog_s=None if self.free_run else watchdog_s,
+            # sim time does not run while the loop stalls, so the tick-gap watchdog guards real hardware only
+            watchdog_s=None if backend.paced_by_simulation else watchdog_s,
             heartbeat_timeout_s=heartbeat_timeout_s,
             events=self.events,
         )
+        initial = stability(config)["discrete"]
         if start_in_safe_state:
             self._core.estop("started in the safe state")
+        elif not initial.stable:
+            # never start assisting with a configuration the guard would refuse: the operator must reset
+            least = pole_detail(initial, config.sample_hz)
+            self._core.estop(
+                f"initial configuration unstable (|z| = {least['abs']:.6f} at {least['freq_hz']:.2f} Hz); reset to run it"
+            )
         # request-side state (written only under _change_lock, by callers' threads)
         self._change_lock = threading.Lock()
         self._target_config = config
         self._target_limits = limits
-        initial = stability(config)["discrete"]
         self._config_snap = config_dict(config, limits, initial.stable, forced=not initial.stable)
         self._sim_snap: dict[str, Any] | None = self._read_sim_config()
         self._counters_snap: dict[str, Any] = self._read_counters()
@@ -396,6 +409,24 @@ class LoopRunner:
         raise TypeError(f"unknown change {item!r}")
 
     def _run(self) -> None:
+        """Thread body: the tick loop, guarded so that an escaping error still leaves the drive at 0 N·m."""
+        if self.rt_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))  # this thread only
+            except (OSError, AttributeError, ValueError) as exc:
+                self.events.append(Event(time.time(), "rt_priority_unavailable", "scheduler", repr(exc)))
+        try:
+            self._tick_loop()
+        except BaseException as exc:  # noqa: BLE001 - last line of defence
+            self._loop_error = f"loop thread died: {exc!r}"
+            self.events.append(Event(time.time(), "loop_died", SafeCause.BACKEND_ERROR.value, self._loop_error))
+            try:
+                self.backend.write(0.0)
+            except Exception:  # noqa: BLE001
+                pass
+            raise
+
+    def _tick_loop(self) -> None:
         core, backend, telemetry, timing = self._core, self.backend, self.telemetry, self.timing
         period = self.period_s
         paced = backend.paced_by_simulation
@@ -440,8 +471,7 @@ class LoopRunner:
             except Exception as exc:  # noqa: BLE001 - never leave the drive with a stale command
                 core._enter(SafeCause.BACKEND_ERROR, f"tick raised {exc!r}", inputs.wall_t, None)
                 applied = core.limiter.step(0.0, inputs.dt_s, safe=True).applied_nm
-                row = (None,) * (len(FIELDS) - 4) + (None, applied, None, None, 1.0)  # type: ignore[assignment]
-                row = tuple(row[: len(FIELDS)])
+                row = (None, None, None, None, None, None, applied, None, None, 1.0)
                 self._loop_error = repr(exc)
             try:
                 backend.write(applied)
@@ -505,6 +535,11 @@ class LoopRunner:
         """The (immutable) controller and limiter configurations last applied."""
         return self._target_config, self._target_limits
 
+    def since_last_tick_s(self) -> float | None:
+        """Wall time since the loop last finished a tick, s (None before the first)."""
+        last = self._last_tick_mono
+        return (time.monotonic() - last) if last is not None else None
+
     def config_snapshot(self) -> dict[str, Any]:
         """Same body as GET /api/config."""
         return dict(self._config_snap)
@@ -549,6 +584,7 @@ class LoopRunner:
             "backend": self.backend_name,
             "running": self.running,
             "free_run": self.free_run,
+            "rt_priority": self.rt_priority,
             "sample_hz": 1.0 / self.period_s,
             "uptime_s": (time.monotonic() - self._started_mono) if self._started_mono else 0.0,
             "ticks": self.timing.ticks,
@@ -618,7 +654,11 @@ class LoopRunner:
                         },
                     )
                 forced = forced_now = not report.stable
-            self._submit(_ConfigChange(new_cfg, new_lim))
+            # discretise the new filters here, off the loop; the loop only places states (floats)
+            prepared: AssistConfig | PreparedConfig = new_cfg
+            if controller_changed:
+                prepared = self._core.controller.prepare(new_cfg)
+            self._submit(_ConfigChange(prepared, new_lim))
             self._target_config, self._target_limits = new_cfg, new_lim
             self._config_snap = config_dict(new_cfg, new_lim, stable, forced)
             if forced_now:

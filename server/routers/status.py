@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Response
 
 from server.deps import RunnerDep
 from server.schemas import HealthOut, StatusOut
 
 router = APIRouter(tags=["status"])
+
+STALL_S = 1.0
+"""/healthz reports the loop stalled when no tick finished for this long, s."""
 
 
 @router.get("/api/status", response_model=StatusOut, summary="Loop, safety and backend status")
@@ -17,7 +20,19 @@ def get_status(runner: RunnerDep) -> dict[str, Any]:
     return runner.status_snapshot()
 
 
-@router.get("/healthz", response_model=HealthOut, summary="Liveness: the loop thread is running")
-def healthz(runner: RunnerDep) -> dict[str, Any]:
+@router.get(
+    "/healthz",
+    response_model=HealthOut,
+    summary="Liveness: the loop thread is running",
+    description="200 while the loop thread runs and ticks (also in the safe state); 503 when it has "
+    f"stopped or not ticked for {STALL_S} s.",
+    responses={503: {"model": HealthOut}},
+)
+def healthz(runner: RunnerDep, response: Response) -> dict[str, Any]:
     safety = runner.safety_snapshot()
-    return {"ok": runner.running, "running": runner.running, "safe_state": safety["safe_state"]}
+    running = runner.running
+    since = runner.since_last_tick_s()
+    ok = running and (since is None or since < STALL_S)
+    if not ok:
+        response.status_code = 503
+    return {"ok": ok, "running": running, "safe_state": safety["safe_state"]}

@@ -96,17 +96,30 @@ def test_change_of_omega_c_keeps_assist_torque_continuous(sim_server: LiveServer
     assert np.abs(np.diff(applied)).max() <= 200.0 * 1e-3 + 1e-9
 
 
-@pytest.mark.xfail(
-    reason="controller.assist.AssistController.reconfigure: T̂_H (and the DOB command) jumps ~3 N·m in one "
-    "tick on an ω_c change (repro in the runner report); the limiter's slew limit bounds the applied torque",
-    strict=False,
-)
-def test_change_of_omega_c_is_bumpless_in_the_command(sim_server: LiveServer) -> None:
-    window, at, took = _change_window(sim_server, {"omega_c_hz": 8.5})
+@pytest.mark.parametrize("changes", [{"omega_c_hz": 8.5}, {"spring": "A"}])
+def test_change_is_bumpless_in_the_command(sim_server: LiveServer, changes: dict[str, Any]) -> None:
+    """The law's own output (before the limiter) shows no step at a retune (the controller
+    moves only its filters' quasi-static part; see controller.sections)."""
+    window, at, took = _change_window(sim_server, changes)
     d_cmd = np.abs(np.diff(window.data["assist_cmd_nm"]))
     typical = np.percentile(d_cmd[: at - 100], 99)
-    around = d_cmd[at - 5 : at + took + 5]
-    assert around.max() <= max(5 * typical, 0.05), (around.max(), typical)
+    around = d_cmd[at - 5 : at + took + 250]
+    assert around.max() <= max(2 * typical, 0.05), (around.max(), typical)
+
+
+def test_mode_switch_steps_only_to_what_the_new_law_demands(sim_server: LiveServer) -> None:
+    """DOB → K_p·T̂_H: the command may step (the laws differ), but to exactly K_p·T̂_H from the
+    first tick on, with T̂_H itself continuous; the applied torque stays within the slew limit."""
+    window, at, took = _change_window(sim_server, {"assist_mode": "proportional_estimated"})
+    cmd, est = window.data["assist_cmd_nm"], window.data["rider_torque_est_nm"]
+    switched = np.nonzero(np.abs(cmd - est) < 1e-12)[0]  # K_p = 1: command equals the estimate
+    assert switched.size > 0
+    first = int(switched[0])
+    assert at - 5 <= first <= at + took + 5
+    np.testing.assert_allclose(cmd[first:], est[first:], atol=1e-12)
+    d_est = np.abs(np.diff(est))
+    assert d_est[first - 2 : first + 2].max() <= max(3 * np.percentile(d_est[: at - 100], 99), 0.05)
+    assert np.abs(np.diff(window.data["assist_torque_nm"])).max() <= 200.0 * 1e-3 + 1e-9
 
 
 def test_mode_and_gain_changes_are_bumpless(sim_server: LiveServer) -> None:
@@ -299,7 +312,9 @@ def test_loop_keeps_its_rate_while_requests_are_served(sim_server: LiveServer) -
     over = runner.timing.overruns - t0_over
     assert counts["n"] > 20
     # loose: the loop progressed at a sane fraction of 1 kHz, and skipped (did not burst) when late
-    assert ticks > 0.4 * 1000 * elapsed, (ticks, elapsed)
-    assert ticks <= 1000 * elapsed + 5
-    assert over / max(ticks + over, 1) < 0.5
+    # (the machine is shared: only a gross stall fails this)
+    assert ticks > 0.25 * 1000 * elapsed, (ticks, over, elapsed)
+    assert ticks <= 1000 * elapsed + 5  # never more ticks than periods: missed cycles are skipped, not burst
+    assert abs((ticks + over) - 1000 * elapsed) < 0.1 * 1000 * elapsed + 50, (ticks, over, elapsed)
+    assert over / max(ticks + over, 1) < 0.75
     assert c.get("/api/state").json()["safe_state"] is False

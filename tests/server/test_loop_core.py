@@ -157,3 +157,35 @@ def test_second_cause_recorded_once() -> None:
         core.tick(_sample(health=Health.STALE), _inputs())
     kinds = [(e.kind, e.cause) for e in core.events.recent()]
     assert kinds == [("safe_state_entered", "estop"), ("safe_state_cause", "stale")]
+
+
+@pytest.mark.parametrize("new_fc", [8.001, 8.5, 12.0])
+def test_omega_c_change_on_the_nonlinear_sim_is_smooth(new_fc: float) -> None:
+    """On the nonlinear sim (friction, quantised encoders: filters full of transients) a change
+    of ω_c steps the command no more than the loop's own tick-to-tick motion."""
+    from dataclasses import replace
+
+    bike = SimBike(mass_kg=10.0)
+    core = LoopCore(AssistConfig(), LimiterConfig(max_abs_nm=20.0))
+    cmds = []
+    for k in range(1800):
+        if k == 1500:
+            core.apply(replace(core.config, omega_c_hz=new_fc))
+        s = bike.read()
+        r = core.tick(s, _inputs())
+        bike.write(r.applied_nm)
+        cmds.append(r.row[5])
+    d = [abs(b - a) for a, b in zip(cmds, cmds[1:])]
+    before = max(d[1000:1495])
+    around = max(d[1495:1800])
+    assert around <= 1.6 * before
+
+
+def test_loop_settles_the_filters_on_the_first_sample() -> None:
+    """A handlebar resting at 0.4 rad when the loop starts: no estimate, no command."""
+    from hwio.base import SensorSample
+
+    core = LoopCore(AssistConfig(), LimiterConfig())
+    for k in range(50):
+        r = core.tick(SensorSample(t_s=k * 1e-3, theta_h_rad=0.4, theta_m_rad=0.4, rider_torque_nm=0.0), _inputs())
+        assert abs(r.row[4]) < 1e-9 and abs(r.applied_nm) < 1e-9

@@ -1,0 +1,205 @@
+"""LoopRunner without HTTP: free-run vs paced give identical numbers, notifications, faults, heartbeat."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.assist import AssistConfig
+from controller.limiter import LimiterConfig
+from hwio.sim import SimBike
+from server.runner import ChangeRefused, LoopRunner
+from tests.server.conftest import start_server, test_settings
+from tests.server.fake_backends import FakeBike
+
+
+def _run_ticks(runner: LoopRunner, n: int, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while runner.telemetry.count < n:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+
+
+def test_free_run_and_paced_give_identical_numbers() -> None:
+    n = 600
+    data = {}
+    for free in (True, False):
+        runner = LoopRunner(SimBike(mass_kg=10.0), AssistConfig(), LimiterConfig(), free_run=free, watchdog_s=None)
+        assert runner.free_run is free
+        runner.start()
+        try:
+            _run_ticks(runner, n)
+        finally:
+            runner.stop()
+        w = runner.telemetry.last(runner.telemetry.count)
+        assert w is not None and w.first_index == 0
+        data[free] = np.column_stack([w.data[k][:n] for k in ("t_s", "theta_h_rad", "assist_cmd_nm", "assist_torque_nm")])
+    np.testing.assert_array_equal(data[True], data[False])
+
+
+def test_subscribe_sees_changes_and_events() -> None:
+    runner = LoopRunner(FakeBike(), AssistConfig(), LimiterConfig(), free_run=False, watchdog_s=None)
+    seen: list[tuple[str, dict[str, Any]]] = []
+    unsubscribe = runner.subscribe(lambda kind, payload: seen.append((kind, payload)))
+    runner.start()
+    try:
+        new = runner.request_config_change({"omega_c_hz": 9.0})
+        assert new["omega_c_hz"] == 9.0 and runner.config_snapshot() == new
+        runner.request_sim_change({"mass_kg": 5.0})
+        assert runner.sim_snapshot() == {"mass_kg": 5.0, "rider_profile": "sine"}
+        with pytest.raises(ChangeRefused) as refused:
+            runner.request_sim_change({"mass_kg": 500.0})
+        assert refused.value.status_code == 422
+        with pytest.raises(ChangeRefused) as refused:
+            runner.request_config_change({"omega_c_hz": 30.0})
+        assert refused.value.status_code == 409
+        with pytest.raises(ChangeRefused) as refused:
+            runner.request_config_change({"omega_c_hz": True})
+        assert refused.value.status_code == 422
+        assert runner.estop("test")["safe_state"] is True
+        assert runner.reset()["safe_state"] is False
+        time.sleep(0.1)
+    finally:
+        runner.stop()
+    kinds = [k for k, _ in seen]
+    assert "config" in kinds and "sim" in kinds and "event" in kinds
+    assert any(k == "event" and p["kind"] == "safe_state_entered" for k, p in seen)
+    unsubscribe()
+
+
+def test_stop_ramps_torque_to_zero_and_closes() -> None:
+    bike = FakeBike()
+    runner = LoopRunner(bike, AssistConfig(mode="proportional", proportional_gain=5.0), LimiterConfig(), watchdog_s=None)
+    runner.start()
+    _run_ticks(runner, 1200)
+    assert abs(bike.writes[-1]) > 0.5
+    runner.stop()
+    assert bike.closed
+    tail = np.abs(np.array(bike.writes[-80:]))
+    assert tail[-1] == 0.0
+    peak = int(np.argmax(tail))
+    assert np.all(np.diff(tail[peak:]) <= 1e-12)  # monotone ramp to zero
+    assert len(tail) - peak <= 52  # within safe_ramp_s (50 ms at 1 kHz) + the final write
+
+
+def test_backend_exception_enters_safe_state_and_loop_survives() -> None:
+    bike = FakeBike()
+    runner = LoopRunner(bike, AssistConfig(), LimiterConfig(), watchdog_s=None)
+    runner.start()
+    try:
+        _run_ticks(runner, 100)
+        bike.raise_on_read = True
+        time.sleep(0.05)
+        status = runner.status_snapshot()
+        assert status["safety"]["safe_state"] is True and status["safety"]["cause"] == "backend_error"
+        assert "adapter gone" in status["safety"]["detail"]
+        assert runner.running
+        bike.raise_on_read = False
+        ticks = runner.telemetry.count
+        time.sleep(0.05)
+        assert runner.telemetry.count > ticks
+    finally:
+        runner.stop()
+
+
+def test_heartbeat_required_over_http() -> None:
+    live, stop = start_server(test_settings(heartbeat_timeout_s=0.8))
+    try:
+        c = live.client
+        for _ in range(5):
+            assert c.post("/api/heartbeat").status_code == 204
+            time.sleep(0.1)
+        assert c.get("/api/state").json()["safe_state"] is False
+        time.sleep(1.3)
+        status = c.get("/api/status").json()
+        assert status["safety"]["safe_state"] is True and status["safety"]["cause"] == "heartbeat"
+        assert status["heartbeat"]["required"] is True
+        # still latched after heartbeats resume; reset (which counts as a heartbeat) leaves it
+        c.post("/api/heartbeat")
+        time.sleep(0.05)
+        assert c.get("/api/state").json()["safe_state"] is True
+        assert c.post("/api/reset").json()["safe_state"] is False
+    finally:
+        stop()
+
+
+def test_start_in_safe_state_needs_reset() -> None:
+    live, stop = start_server(test_settings(start_in_safe_state=True))
+    try:
+        c = live.client
+        time.sleep(0.1)
+        state = c.get("/api/state").json()
+        assert state["safe_state"] is True and state["assist_torque_nm"] == 0.0
+        assert c.post("/api/reset").json()["safe_state"] is False
+    finally:
+        stop()
+
+
+def test_unstable_initial_config_starts_in_safe_state() -> None:
+    runner = LoopRunner(FakeBike(), AssistConfig(omega_c_hz=25.0), LimiterConfig(), watchdog_s=None)
+    snap = runner.safety_snapshot()
+    assert snap["safe_state"] is True and "unstable" in snap["detail"]
+    assert runner.config_snapshot()["forced_unstable"] is True
+
+
+def test_healthz_503_when_the_loop_stalls(monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading as _threading
+
+    from server.routers import status as status_router
+
+    monkeypatch.setattr(status_router, "STALL_S", 0.2)
+    gate = _threading.Event()
+    gate.set()
+
+    class StallingBike(FakeBike):
+        def read(self):  # type: ignore[no-untyped-def]
+            gate.wait()
+            return super().read()
+
+    live, stop = start_server(test_settings(watchdog_s=None), backend_factory=lambda _s: StallingBike())
+    try:
+        assert live.client.get("/healthz").status_code == 200
+        gate.clear()  # the loop blocks in read()
+        time.sleep(0.4)
+        r = live.client.get("/healthz")
+        assert r.status_code == 503 and r.json()["ok"] is False and r.json()["running"] is True
+        gate.set()
+        time.sleep(0.1)
+        assert live.client.get("/healthz").status_code == 200
+    finally:
+        gate.set()
+        stop()
+
+
+def test_watchdog_on_a_hardware_backend_stall() -> None:
+    class HardwareBike(FakeBike):
+        stall_s = 0.0
+
+        @property
+        def paced_by_simulation(self) -> bool:
+            return False
+
+        def read(self):  # type: ignore[no-untyped-def]
+            if self.stall_s:
+                time.sleep(self.stall_s)
+                self.stall_s = 0.0
+            return super().read()
+
+    bike = HardwareBike()
+    runner = LoopRunner(bike, AssistConfig(), LimiterConfig(), watchdog_s=0.1)
+    runner.start()
+    try:
+        _run_ticks(runner, 50)
+        runner.reset()
+        t0 = time.time()
+        bike.stall_s = 0.3
+        time.sleep(0.5)
+        safety = runner.safety_snapshot()
+        assert safety["safe_state"] is True and safety["cause"] == "watchdog"
+        events = runner.status_snapshot()["events"]
+        assert any(e["kind"] == "safe_state_entered" and e["cause"] == "watchdog" and e["t"] >= t0 for e in events)
+    finally:
+        runner.stop()
