@@ -67,4 +67,7 @@ def create_app(settings: Settings | None = None, backend_factory: BackendFactory
     app.add_exception_handler(RequestValidationError, _invalid)
     for module in (config, sim, state, status, analysis, safety):
         app.include_router(module.router)
+    from web.dashboard import router as dashboard_router  # the page at / and its static files
+
+    app.include_router(dashboard_router)
     return app

@@ -39,7 +39,13 @@ class Settings(BaseSettings):
     safe_ramp_s: float = Field(0.05, gt=0.0, le=SAFE_RAMP_MAX_S, description="In the safe state T_M reaches 0 within this time, s.")
     omega_c_hz: float = Field(8.0, ge=0.5, le=200.0, description="Initial Q-filter cut-off, Hz.")
     spring: Literal["A", "B"] = Field("B", description="Spring set the controller's model assumes.")
-    assist_mode: Literal["off", "proportional", "proportional_estimated", "dob"] = Field("dob", description="Initial assist law.")
+    assist_mode: Literal["off", "proportional", "proportional_estimated", "dob"] = Field(
+        "proportional_estimated",
+        description=(
+            "Initial assist law. K_p·T̂_H by default: the DOB is stable on the free handlebar at 8 Hz, but on the "
+            "simulated bike it limit-cycles against the stuck tyre patch (README, 'The DOB against the ground')."
+        ),
+    )
     proportional_gain: float = Field(1.0, ge=0.0, le=20.0, description="Initial K_p of the proportional laws.")
     telemetry_capacity: int = Field(20_000, ge=100, description="Rows kept in the telemetry ring (20 s at 1 kHz).")
     rt_priority: int | None = Field(None, ge=1, le=99, description="SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE); None = normal scheduling.")

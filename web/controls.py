@@ -130,6 +130,7 @@ class ClientControls:
                     _Field("rider_profile", "sim", self.profile, self.profile.value),
                 ]
             self.pending_note = gui.add_markdown("")
+            self.preview_md = gui.add_markdown("")
             self.apply_button = gui.add_button("Apply", color="green", icon=viser.Icon.CHECK)
             self.revert_button = gui.add_button("Revert", icon=viser.Icon.ARROW_BACK_UP)
             self.reset_button = gui.add_button("Reset (leave safe state)", icon=viser.Icon.REFRESH)
@@ -138,6 +139,10 @@ class ClientControls:
         self.revert_button.on_click(self._on_revert)
         self.reset_button.on_click(self._on_reset)
         self.token.on_update(lambda _e: self._update_lock())
+        for f in self.fields:
+            if f.source == "config":
+                f.handle.on_update(self._on_edit)
+        self._preview_timer: threading.Timer | None = None
         self._writes_ok = False
         self._update_lock()
 
@@ -184,6 +189,23 @@ class ClientControls:
             if self.pending_note.content != note:
                 self.pending_note.content = note
 
+    # --- analysis of a pending edit, before Apply ---------------------------------------
+
+    def _on_edit(self, event: Any) -> None:
+        if getattr(event, "client", None) is None:
+            return  # set by refresh(), not by the user
+        if self._preview_timer is not None:
+            self._preview_timer.cancel()
+        self._preview_timer = threading.Timer(PREVIEW_DEBOUNCE_S, self._preview)
+        self._preview_timer.daemon = True
+        self._preview_timer.start()
+
+    def _preview(self) -> None:
+        """Stability of the edited config (as the guard will judge it) into `preview_md`."""
+        with self._lock:
+            changes = {f.key: f.handle.value for f in self.fields if f.source == "config" and f.edited()}
+        self.preview_md.content = preview_text(self._runner, changes)
+
     # --- actions --------------------------------------------------------------------------
 
     def _on_apply(self, _event: Any) -> None:
@@ -204,10 +226,12 @@ class ClientControls:
         except Exception as exc:  # ChangeRefused (409/422) or a validation error
             self.message.content = f"**Refused:** {describe_refusal(exc)}"
             self._revert_fields()
+            self.preview_md.content = ""
             return
         applied = ", ".join(f"{k} = {v}" for k, v in {**config_changes, **sim_changes}.items())
         self.message.content = f"applied {applied}"
         self._accept_fields()
+        self.preview_md.content = ""
 
     def _accept_fields(self) -> None:
         with self._lock:
@@ -226,6 +250,7 @@ class ClientControls:
 
     def _on_revert(self, _event: Any) -> None:
         self._revert_fields()
+        self.preview_md.content = ""
         self.message.content = "reverted to the running values"
 
     def _on_estop(self, _event: Any) -> None:
@@ -249,6 +274,36 @@ class ClientControls:
             self.message.content = "reset: safe state cleared"
         except Exception as exc:
             self.message.content = f"**Reset refused:** {describe_refusal(exc)}"
+
+
+PREVIEW_DEBOUNCE_S = 0.4
+"""Quiet time after the last edit before the pending config is analysed, s."""
+
+
+def preview_text(runner: Any, changes: dict[str, Any]) -> str:
+    """Markdown verdict of the discrete closed loop with `changes` applied ("" when none or unknown).
+
+    Uses the runner's own validation (`server.runner.build_config`) and `controller.analysis.stability`,
+    so it agrees with the guard that will judge Apply.
+    """
+    if not changes or not hasattr(runner, "current_configs"):
+        return ""
+    try:
+        from controller.analysis import stability
+        from server.runner import build_config, pole_detail
+
+        base, limits = runner.current_configs()
+        cfg, _ = build_config(base, limits, changes)
+        report = stability(cfg)["discrete"]
+        least = pole_detail(report, cfg.sample_hz)
+    except ValueError as exc:
+        return f"*pending change invalid:* {exc}"
+    except Exception as exc:  # noqa: BLE001 - a preview must never break the panel
+        return f"*analysis unavailable:* {exc}"
+    pole = f"z = {least['pole'][0]:.5f}{least['pole'][1]:+.5f}j, |z| = {least['abs']:.6f}, {least['freq_hz']:.2f} Hz"
+    if report.stable:
+        return f"pending change: **stable** (least-stable pole {pole})"
+    return f"pending change: **UNSTABLE** — least-stable pole {pole}; Apply will be refused"
 
 
 def _profiles(sim: dict[str, Any]) -> tuple[str, ...]:

@@ -50,11 +50,12 @@ def static_file(name: str) -> FileResponse:
 @router.get("/view-info", summary="Where the live 3-D view listens, and whether writes need the token")
 def view_info(request: Request) -> dict[str, Any]:
     """{"viser_port": int | None, "writes_require_token": bool}."""
-    settings = getattr(request.app.state, "settings", None)
+    state = request.app.state
+    settings = getattr(state, "settings", None)
     port: int | None = None
-    view = getattr(request.app.state, "view", None)
-    if view is not None and getattr(view, "port", None):
-        port = int(view.port)
+    if hasattr(state, "view"):  # set by the lifespan: the running view (its bound port) or None
+        view = state.view
+        port = int(view.port) if view is not None and getattr(view, "port", None) else None
     elif settings is not None and getattr(settings, "viser_port", None):
         port = int(settings.viser_port)
     requires = False

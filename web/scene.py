@@ -44,6 +44,9 @@ ARROW_MIN_M = 0.002
 TODDLER_REFERENCE_KG = 10.0
 """Mass the toddler model is drawn at scale 1 for, kg (the paper's 10 kg load)."""
 
+SHADOWS = False
+"""Cast/receive shadows: off — they cost a weak client (phone, software WebGL) most of its frame time."""
+
 RIDER_COLOUR = (40, 110, 230)
 ASSIST_COLOUR = (245, 140, 20)
 SAFE_COLOUR = (220, 30, 30)
@@ -115,6 +118,8 @@ class BikeScene:
             color=grey,
             position=HEAD_CENTRE_M,
             wxyz=quat_axis_angle((0.0, 1.0, 0.0), -RAKE_RAD),
+            cast_shadow=SHADOWS,
+            receive_shadow=SHADOWS,
         )
         s.add_frame(
             "/bike/steer",
@@ -137,6 +142,8 @@ class BikeScene:
             radial_segments=48,
             position=hub,
             wxyz=_X_TO_Y_CYL,
+            cast_shadow=SHADOWS,
+            receive_shadow=SHADOWS,
         )
         s.add_cylinder(
             "/bike/steer/turn/wheel/rim",
@@ -146,9 +153,11 @@ class BikeScene:
             radial_segments=48,
             position=hub,
             wxyz=_X_TO_Y_CYL,
+            cast_shadow=SHADOWS,
+            receive_shadow=SHADOWS,
         )
         # A spoke-like bar so the wheel's turn is visible from above.
-        s.add_box("/bike/steer/turn/wheel/mark", color=(230, 60, 60), dimensions=(2 * WHEEL_RADIUS_M * 0.8, 0.05, 0.02), position=hub)
+        s.add_box("/bike/steer/turn/wheel/mark", color=(230, 60, 60), dimensions=(2 * WHEEL_RADIUS_M * 0.8, 0.05, 0.02), position=hub, cast_shadow=SHADOWS, receive_shadow=SHADOWS)
         # Stem and handlebar.
         bar_z = 0.22
         self._tube(s, "/bike/steer/turn/stem", (0.0, 0.0, 0.0), (-0.06, 0.0, bar_z), 0.028, grey)
@@ -159,6 +168,8 @@ class BikeScene:
             color=(60, 60, 60),
             position=(-0.08, 0.0, bar_z),
             wxyz=_X_TO_Y_CYL,
+            cast_shadow=SHADOWS,
+            receive_shadow=SHADOWS,
         )
         for side in (1.0, -1.0):
             s.add_cylinder(
@@ -168,14 +179,16 @@ class BikeScene:
                 color=RIDER_COLOUR if side > 0 else ASSIST_COLOUR,
                 position=(-0.08, side * (GRIP_HALF_SPAN_M - 0.05), bar_z),
                 wxyz=_X_TO_Y_CYL,
+                cast_shadow=SHADOWS,
+                receive_shadow=SHADOWS,
             )
         # Child seat ahead of the bar; the load's centre at LOAD_RADIUS_M from the axis.
         seat_x = LOAD_RADIUS_M
-        s.add_box("/bike/steer/turn/seat/base", color=(240, 200, 60), dimensions=(0.28, 0.30, 0.04), position=(seat_x, 0.0, 0.08))
-        s.add_box("/bike/steer/turn/seat/back", color=(240, 200, 60), dimensions=(0.04, 0.30, 0.30), position=(seat_x + 0.14, 0.0, 0.23))
+        s.add_box("/bike/steer/turn/seat/base", color=(240, 200, 60), dimensions=(0.28, 0.30, 0.04), position=(seat_x, 0.0, 0.08), cast_shadow=SHADOWS, receive_shadow=SHADOWS)
+        s.add_box("/bike/steer/turn/seat/back", color=(240, 200, 60), dimensions=(0.04, 0.30, 0.30), position=(seat_x + 0.14, 0.0, 0.23), cast_shadow=SHADOWS, receive_shadow=SHADOWS)
         self._toddler = s.add_frame("/bike/steer/turn/seat/toddler", show_axes=False, position=(seat_x, 0.0, 0.10))
-        s.add_box("/bike/steer/turn/seat/toddler/body", color=(120, 190, 120), dimensions=(0.14, 0.20, 0.26), position=(0.02, 0.0, 0.15))
-        s.add_icosphere("/bike/steer/turn/seat/toddler/head", radius=0.08, color=(250, 210, 180), position=(0.02, 0.0, 0.36))
+        s.add_box("/bike/steer/turn/seat/toddler/body", color=(120, 190, 120), dimensions=(0.14, 0.20, 0.26), position=(0.02, 0.0, 0.15), cast_shadow=SHADOWS, receive_shadow=SHADOWS)
+        s.add_icosphere("/bike/steer/turn/seat/toddler/head", radius=0.08, color=(250, 210, 180), position=(0.02, 0.0, 0.36), cast_shadow=SHADOWS, receive_shadow=SHADOWS)
         self._rider_arrow = s.add_arrows(
             "/bike/steer/turn/rider_torque",
             points=_grip_arrow(GRIP_HALF_SPAN_M, 0.0, 1.0, bar_z + 0.05),
@@ -192,6 +205,9 @@ class BikeScene:
             head_radius=0.03,
             head_length=0.05,
         )
+        # Static legends at the grips (they turn with the bar; no per-frame traffic).
+        s.add_label("/bike/steer/turn/rider_label", "rider T_H", position=(-0.08, GRIP_HALF_SPAN_M, bar_z + 0.12), font_screen_scale=0.8, anchor="bottom-center")
+        s.add_label("/bike/steer/turn/assist_label", "assist T_M", position=(-0.08, -GRIP_HALF_SPAN_M, bar_z + 0.12), font_screen_scale=0.8, anchor="bottom-center")
         self._bar_z = bar_z
         self._safe: bool | None = None
         self._mass_kg: float | None = None
@@ -215,7 +231,7 @@ class BikeScene:
             wxyz = (1.0, 0.0, 0.0, 0.0)
         else:
             wxyz = quat_axis_angle(tuple(axis), math.acos(float(np.dot(z, d)) / length))  # type: ignore[arg-type]
-        s.add_cylinder(name, radius=radius_m, height=length, color=colour, position=tuple((pa + pb) / 2), wxyz=wxyz)
+        s.add_cylinder(name, radius=radius_m, height=length, color=colour, position=tuple((pa + pb) / 2), wxyz=wxyz, cast_shadow=SHADOWS, receive_shadow=SHADOWS)
 
     def set_load(self, mass_kg: float | None) -> None:
         """Show the toddler scaled to the seat mass, kg (hidden when None or 0)."""

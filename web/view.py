@@ -110,7 +110,8 @@ class LiveView:
         self._sample_hz = float(self.runner.config_snapshot().get("sample_hz", 1000.0))
         self._strips: list[MinMaxStrip] = []
         self._next_index = 0
-        self._reset_strips(self.window.value)
+        self._window_request = float(self.window.value)
+        self._reset_strips(self._window_request)
         self.frames = 0
         """Display frames sent (scene updates), for tests and benchmarks."""
         self.chart_frames = 0
@@ -130,15 +131,18 @@ class LiveView:
 
     @property
     def host(self) -> str:
+        """Address the viser server is bound to."""
         return str(self.server.get_host())
 
     # --- GUI --------------------------------------------------------------------------
 
     def _build_global_gui(self) -> None:
         gui = self.server.gui
+        # t_s is simulated time with the sim backend, the backend's own clock otherwise.
+        time_label = "sim time (s)" if self.runner.sim_snapshot() is not None else "backend time (s)"
         with gui.add_folder("Live", order=0.0):
             self.readouts: dict[str, viser.GuiTextHandle] = {
-                "t_s": gui.add_text("sim time (s)", "—", disabled=True),
+                "t_s": gui.add_text(time_label, "—", disabled=True),
                 "theta_h": gui.add_text("θ_H (deg)", "—", disabled=True),
                 "rider": gui.add_text("T_H rider (N·m)", "—", disabled=True),
                 "rider_est": gui.add_text("T̂_H est. (N·m)", "—", disabled=True),
@@ -171,13 +175,13 @@ class LiveView:
         self.window.on_update(lambda e: self._on_window(float(e.target.value)))
 
     def _on_window(self, window_s: float) -> None:
+        """Slider callback (viser's thread): the display thread rebuilds the strips, s."""
         self._window_request = window_s
 
     def _reset_strips(self, window_s: float) -> None:
         """New strips for `window_s`, back-filled from what the ring still holds."""
         self._strips = [MinMaxStrip(len(series), window_s, self._sample_hz, self._n_buckets) for _, series in CHARTS]
         self._window_s = window_s
-        self._window_request = window_s
         block = self._ring.last(int(window_s * self._sample_hz) + 1)
         self._next_index = self._ring.count
         if block is not None:
@@ -187,6 +191,7 @@ class LiveView:
             chart.scales = {"x": viser.uplot.Scale(time=False, range=(-window_s, 0.0))}
 
     def _push(self, data: dict[str, np.ndarray]) -> None:
+        """Fold telemetry columns (`Window.data`) into the strips, in display units."""
         t = data["t_s"]
         for strip, (_, series) in zip(self._strips, CHARTS):
             strip.push(t, np.stack([data[f] * k for f, _, _, k in series], axis=1))
@@ -262,8 +267,9 @@ class LiveView:
         self.frames += 1
 
     def _chart_frame(self) -> None:
-        if self._window_request != self._window_s:
-            self._reset_strips(self._window_request)
+        requested = self._window_request
+        if requested != self._window_s:
+            self._reset_strips(requested)
         sample_hz = float(self.runner.config_snapshot().get("sample_hz", self._sample_hz))
         if sample_hz != self._sample_hz:
             self._sample_hz = sample_hz

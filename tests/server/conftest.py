@@ -67,8 +67,9 @@ def start_server(settings: Settings, backend_factory: BackendFactory | None = No
 
 
 def test_settings(**overrides: Any) -> Settings:
-    """Settings for tests: sim backend, no view, generous watchdog (CI machines stall)."""
-    base: dict[str, Any] = {"viser_port": None, "watchdog_s": 1.0, "port": 0}
+    """Settings for tests: sim backend, DOB (the law most tests are about), no view, generous
+    watchdog (CI machines stall)."""
+    base: dict[str, Any] = {"viser_port": None, "watchdog_s": 1.0, "port": 0, "assist_mode": "dob"}
     base.update(overrides)
     return Settings(**base)
 

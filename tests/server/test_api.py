@@ -57,7 +57,7 @@ def test_config_round_trip(sim_server: LiveServer) -> None:
     c = sim_server.client
     cfg = c.get("/api/config").json()
     assert CONFIG_KEYS <= set(cfg)
-    assert cfg["omega_c_hz"] == 8.0 and cfg["spring"] == "B" and cfg["assist_mode"] == "dob"
+    assert cfg["omega_c_hz"] == 8.0 and cfg["spring"] == "B" and cfg["assist_mode"] == "dob"  # as the fixture set it
     assert cfg["stable"] is True
     r = c.patch("/api/config", json={"omega_c_hz": 10.0, "proportional_gain": 2.0, "torque_limit_nm": 4.0})
     assert r.status_code == 200, r.text

@@ -1,4 +1,5 @@
-"""Fixtures for the web tests: the real server (uvicorn on loopback ports) and headless Chromium.
+"""Fixtures for the web tests: the real server (uvicorn on loopback ports, in a child process
+started from tests/web/serve.py) and headless Chromium.
 
 The browser tests skip, with the reason, when /usr/bin/chromium is absent
 (CI: `apt-get install -y chromium`). Screenshots go to artifacts/screenshots/.
@@ -7,12 +8,16 @@ The browser tests skip, with the reason, when /usr/bin/chromium is absent
 from __future__ import annotations
 
 import os
+import signal
 import socket
-import threading
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Iterator
 
+import httpx
 import pytest
 
 CHROMIUM = Path(os.environ.get("POWERSTEER_CHROMIUM", "/usr/bin/chromium"))
@@ -25,8 +30,19 @@ CHROMIUM_ARGS = [
     "--no-first-run",
     "--disable-quic",
 ]
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+REPO = Path(__file__).resolve().parents[2]
+SCREENSHOTS = REPO / "artifacts" / "screenshots"
 TOKEN = "web-test-token"
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM if the test process dies (Linux), so no server outlives a crashed run."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def free_port() -> int:
@@ -37,55 +53,76 @@ def free_port() -> int:
 
 
 class LiveServer:
-    """The real app (server.main.create_app + web.dashboard.router) under uvicorn in a thread."""
+    """The real app (server.main.create_app + web.dashboard.router) under uvicorn, in a child process."""
 
     def __init__(self, token: str | None = TOKEN) -> None:
-        import uvicorn
-
-        from server.main import create_app
-        from server.settings import Settings
-        from web.dashboard import router
-
         self.port = free_port()
         self.viser_port = free_port()
         self.token = token
-        self.settings = Settings(host="127.0.0.1", port=self.port, viser_port=self.viser_port, token=token)
-        self.app = create_app(self.settings)
-        if not any(getattr(r, "path", None) == "/view-info" for r in self.app.routes):
-            self.app.include_router(router)  # until server.main includes it itself
-        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, name="uvicorn-test", daemon=True)
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.log_path = Path(tempfile.gettempdir()) / f"powersteer-web-test-{self.port}.log"
+        self.http = httpx.Client(base_url=self.url, verify=False, timeout=10.0)
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
     @property
-    def view_url(self) -> str:
-        return f"http://127.0.0.1:{self.view_port}/"
+    def view_port(self) -> int:
+        return self.viser_port
 
     @property
-    def view_port(self) -> int:
-        view = getattr(self.app.state, "view", None)
-        return int(view.port) if view is not None and getattr(view, "port", None) else self.viser_port
+    def view_url(self) -> str:
+        return f"http://127.0.0.1:{self.view_port}/"
 
     @property
     def auth(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
     def start(self) -> "LiveServer":
-        self.thread.start()
-        deadline = time.monotonic() + 20.0
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.05)
+        cmd = [sys.executable, "-m", "tests.web.serve", "--port", str(self.port), "--viser-port", str(self.viser_port)]
+        if self.token:
+            cmd += ["--token", self.token]
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(
+            cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent if sys.platform == "linux" else None
+        )
+        deadline = time.monotonic() + 30.0
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited ({self.proc.returncode}); log: {self.log_path.read_text()[-2000:]}")
+            try:
+                if self.http.get("/api/status").status_code == 200:
+                    port = self.http.get("/view-info").json()["viser_port"]
+                    if port:
+                        self.viser_port = int(port)  # the port the view actually bound
+                        break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"server did not start; log: {self.log_path.read_text()[-2000:]}")
+            time.sleep(0.1)
+        # The viser port answers too.
+        while time.monotonic() < deadline:
+            try:
+                if self.http.get(self.view_url, timeout=2.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
         return self
 
     def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=10.0)
+        self.http.close()
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # uvicorn's graceful shutdown: view, loop, backend
+            try:
+                self.proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5.0)
+        if getattr(self, "_log", None) is not None:
+            self._log.close()
 
 
 @pytest.fixture(scope="session")

@@ -84,7 +84,11 @@ class FakeRunner:
             "sample_hz": self._config["sample_hz"],
             "overruns": 0,
             "timing": {"recent": {"rate_hz": 1000.0, "overruns": 0}},
-            "safety": {"safe_state": self._safe_cause is not None, "cause": self._safe_cause, "detail": ""},
+            "safety": {
+                "safe_state": self._safe_cause is not None,
+                "cause": "estop" if self._safe_cause is not None else None,
+                "detail": self._safe_cause or "",
+            },
             "events": list(self._events),
         }
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
 from tests.web.conftest import LiveServer
@@ -32,8 +31,9 @@ def open_dashboard(page: Any, server: LiveServer, with_token: bool = True) -> No
 
 
 def reset_config(server: LiveServer) -> None:
-    r = httpx.patch(
-        server.url + "/api/config",
+    server.http.post("/api/reset", headers=server.auth)
+    r = server.http.patch(
+        "/api/config",
         json={"omega_c_hz": 8.0, "assist_mode": "dob", "spring": "B", "proportional_gain": 1.0},
         headers=server.auth,
     )
@@ -70,7 +70,7 @@ def test_omega_change_in_page_reaches_api(page: Any, live_server: LiveServer) ->
     page.wait_for_selector("#verdict.stable")
     page.click("#apply")
     page.wait_for_function("document.getElementById('apply-result').textContent.startsWith('applied')", timeout=10_000)
-    assert httpx.get(live_server.url + "/api/config").json()["omega_c_hz"] == pytest.approx(6.5)
+    assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(6.5)
     assert unexpected_errors(page) == []
 
 
@@ -82,14 +82,14 @@ def test_write_without_token_is_refused_in_page(page: Any, live_server: LiveServ
     page.click("#apply")
     page.wait_for_selector("#apply-result.refused")
     assert "401" in page.text_content("#apply-result")
-    assert httpx.get(live_server.url + "/api/config").json()["omega_c_hz"] == pytest.approx(8.0)
+    assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(8.0)
 
 
 def test_rest_change_appears_in_page(page: Any, live_server: LiveServer) -> None:
     reset_config(live_server)
     open_dashboard(page, live_server)
     page.wait_for_function("document.getElementById('f-omega_c_hz').value === '8'")
-    r = httpx.patch(live_server.url + "/api/config", json={"omega_c_hz": 7.25}, headers=live_server.auth)
+    r = live_server.http.patch("/api/config", json={"omega_c_hz": 7.25}, headers=live_server.auth)
     assert r.status_code == 200, r.text
     page.wait_for_function("document.getElementById('f-omega_c_hz').value === '7.25'", timeout=5_000)
     assert "7.25" in page.text_content("#running-config")
@@ -108,6 +108,6 @@ def test_refused_unstable_change_shows_reason(page: Any, live_server: LiveServer
     page.wait_for_selector("#apply-result.refused", timeout=10_000)
     text = page.text_content("#apply-result")
     assert "409" in text and "least-stable pole" in text
-    assert httpx.get(live_server.url + "/api/config").json()["omega_c_hz"] == pytest.approx(8.0)
+    assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(8.0)
     page.screenshot(path=str(screenshots / "dashboard_refused.png"), full_page=True)
     assert unexpected_errors(page, also_allowed=("/api/config",)) == []

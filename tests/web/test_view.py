@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 
 from tests.web.conftest import LiveServer
@@ -14,11 +13,12 @@ from tests.web.conftest import LiveServer
 def field(page: Any, label: str) -> Any:
     """The input of the viser GUI row labelled `label`."""
     return page.locator(
-        f"xpath=//label[normalize-space(text())='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+        f"xpath=//label[normalize-space(.)='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
     ).first
 
 
 def open_view(page: Any, server: LiveServer) -> None:
+    page.set_viewport_size({"width": 1000, "height": 760})  # software WebGL: fewer pixels, faster paints
     page.goto(server.view_url)
     field(page, "sim time (s)").wait_for(timeout=20_000)
     page.wait_for_function(
@@ -28,21 +28,28 @@ def open_view(page: Any, server: LiveServer) -> None:
 
 
 def test_view_connects_and_values_change(page: Any, live_server: LiveServer, screenshots: Path) -> None:
+    live_server.http.post("/api/reset", headers=live_server.auth)
     open_view(page, live_server)
     sim_time = field(page, "sim time (s)")
     theta = field(page, "θ_H (deg)")
     t0, th0 = float(sim_time.input_value()), theta.input_value()
-    page.wait_for_timeout(1500)
-    t1, th1 = float(sim_time.input_value()), theta.input_value()
-    assert t1 > t0 + 0.5, (t0, t1)
-    assert th1 != th0
+    # Values keep changing while the sim runs (polled: a loaded CI box may paint slowly).
+    page.wait_for_function(
+        """([t0, th0]) => { const get = (name) => { const l = [...document.querySelectorAll('label')]
+                 .find(l => l.textContent.trim() === name);
+               return l.closest('.mantine-Flex-root').querySelector('input').value; };
+               return parseFloat(get('sim time (s)')) > t0 + 0.5 && get('θ_H (deg)') !== th0; }""",
+        arg=[t0, th0],
+        timeout=15_000,
+    )
+    assert float(sim_time.input_value()) > t0 + 0.5
     # The charts are drawn (uPlot canvases present).
     assert page.locator("canvas").count() >= 4  # three charts + the 3-D scene
     page.screenshot(path=str(screenshots / "view.png"))
 
 
-def test_view_controls_need_token_and_apply_through_runner(page: Any, live_server: LiveServer) -> None:
-    httpx.patch(live_server.url + "/api/config", json={"omega_c_hz": 8.0, "assist_mode": "dob"}, headers=live_server.auth)
+def test_view_controls_need_token_and_apply_through_runner(page: Any, live_server: LiveServer, screenshots: Path) -> None:
+    live_server.http.patch("/api/config", json={"omega_c_hz": 8.0, "assist_mode": "dob"}, headers=live_server.auth)
     open_view(page, live_server)
     omega = field(page, "ω_c (Hz)")
     assert omega.is_disabled()
@@ -56,7 +63,7 @@ def test_view_controls_need_token_and_apply_through_runner(page: Any, live_serve
         timeout=5_000,
     )
     # A REST change shows up in the view's control.
-    assert httpx.patch(live_server.url + "/api/config", json={"omega_c_hz": 9.5}, headers=live_server.auth).status_code == 200
+    assert live_server.http.patch("/api/config", json={"omega_c_hz": 9.5}, headers=live_server.auth).status_code == 200
     page.wait_for_function(
         """() => { const l = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === 'ω_c (Hz)');
                   return l.closest('.mantine-Flex-root').querySelector('input').value === '9.5'; }""",
@@ -67,11 +74,54 @@ def test_view_controls_need_token_and_apply_through_runner(page: Any, live_serve
     page.wait_for_timeout(300)
     page.get_by_role("button", name="Apply").click()
     page.wait_for_function("document.body.innerText.includes('applied omega_c_hz')", timeout=5_000)
-    assert httpx.get(live_server.url + "/api/config").json()["omega_c_hz"] == pytest.approx(7.5)
+    assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(7.5)
     # An unstable change is refused and the guard's reason is shown.
     omega.fill("25")
-    page.wait_for_timeout(300)
+    # The pending edit is analysed before Apply …
+    page.wait_for_function("document.body.innerText.includes('pending change: UNSTABLE')", timeout=10_000)
     page.get_by_role("button", name="Apply").click()
     page.wait_for_function("document.body.innerText.includes('least-stable pole')", timeout=5_000)
     assert "409" in page.inner_text("body")
-    assert httpx.get(live_server.url + "/api/config").json()["omega_c_hz"] == pytest.approx(7.5)
+    assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(7.5)
+    page.screenshot(path=str(screenshots / "view_refused.png"))
+
+
+def test_view_traffic_per_client_is_bounded(live_server: LiveServer) -> None:
+    """A plain websocket client (no browser) receives a bounded, steady stream (see web.view)."""
+    import asyncio
+    import time
+
+    import viser
+    import websockets
+
+    async def measure(seconds: float) -> tuple[float, float]:
+        async with websockets.connect(
+            f"ws://127.0.0.1:{live_server.view_port}",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            max_size=None,
+            compression=None,
+        ) as ws:
+            settle = time.perf_counter() + 1.0
+            while time.perf_counter() < settle:  # initial scene/GUI burst
+                try:
+                    await asyncio.wait_for(ws.recv(), timeout=0.2)
+                except asyncio.TimeoutError:
+                    pass
+            nbytes = frames = 0
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                try:
+                    nbytes += len(await asyncio.wait_for(ws.recv(), timeout=0.5))
+                    frames += 1
+                except asyncio.TimeoutError:
+                    pass
+            dt = time.perf_counter() - t0
+            return nbytes / dt, frames / dt
+
+    # Playwright's sync API owns this thread's event loop: measure on a thread of our own.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:
+        bytes_per_s, frames_per_s = pool.submit(lambda: asyncio.run(measure(2.0))).result(timeout=30)
+    assert 5 <= frames_per_s <= 70, frames_per_s  # 20–60 Hz display rate, windowed by viser
+    assert 10_000 < bytes_per_s < 1_000_000, bytes_per_s

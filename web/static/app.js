@@ -91,6 +91,7 @@ async function pollStatus() {
   $("status-line").textContent =
     "backend " + (st.backend || "?") + " · loop " + rate + " · overruns " + (st.overruns ?? "—") +
     (safety.safe_state ? " · safe state: " + (safety.cause || "") + (safety.detail ? " (" + safety.detail + ")" : "") : "");
+  keepHeartbeat(st.heartbeat);
   const events = st.events || [];
   if (events.length !== ui.lastEventCount || (events.length && events[events.length - 1].t !== ui.lastEventT)) {
     ui.lastEventCount = events.length;
@@ -103,6 +104,16 @@ async function pollStatus() {
       return li;
     }));
   }
+}
+
+// While the server requires a client heartbeat (settings.heartbeat_timeout_s), send one at a
+// third of the timeout (at most 1 s apart); the loop enters the safe state if they lapse.
+function keepHeartbeat(hb) {
+  const period = hb && hb.required && hb.timeout_s ? Math.min(1000, (1000 * hb.timeout_s) / 3) : 0;
+  if (period === ui.heartbeatPeriod) return;
+  clearInterval(ui.heartbeatTimer);
+  ui.heartbeatPeriod = period;
+  if (period) ui.heartbeatTimer = setInterval(() => api("POST", "/api/heartbeat").catch(() => {}), period);
 }
 
 // --- config form --------------------------------------------------------------------------
@@ -232,6 +243,16 @@ function schedulePreview() {
 }
 
 async function preview() {
+  // One analysis request pair in flight at a time; edits meanwhile trigger one more at the end.
+  if (ui.previewBusy) { ui.previewAgain = true; return; }
+  ui.previewBusy = true;
+  try { await previewOnce(); } finally {
+    ui.previewBusy = false;
+    if (ui.previewAgain) { ui.previewAgain = false; schedulePreview(); }
+  }
+}
+
+async function previewOnce() {
   const omega = fieldValue("omega_c_hz");
   if (omega === null || omega < 0.5 || omega > 200) {
     $("verdict").textContent = "ω_c must be within 0.5…200 Hz";
@@ -296,9 +317,7 @@ async function loadViewInfo() {
 }
 
 function updateTokenNote() {
-  $("token-note").textContent = ui.requiresToken
-    ? (token() ? "Token set for this tab (sessionStorage)." : "Writes need the token: enter it here.")
-    : "No token needed on this server (loopback, none configured).";
+  $("token-note").textContent = ui.requiresToken ? (token() ? "" : "writes need the token") : "no token needed";
 }
 
 async function loadExperiments() {
