@@ -17,10 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import expm
 
 from controller.assist import AssistConfig, AssistMode, controller_state_space
-from controller.models import closed_loop_eq8, g_h, g_r, plant_state_space
+from controller.models import closed_loop_eq8, g_h, g_r, plant_state_space, zoh
 from controller.params import PlantParams
 from controller.sections import Matrix
 
@@ -85,16 +84,28 @@ def closed_loop(
     discrete: bool,
     actual_plant: PlantParams | None = None,
     computation_delay_samples: int = 0,
+    environment: tuple[float, float] | None = None,
 ) -> ClosedLoop:
-    """Interconnect plant and controller (see module docstring)."""
+    """Interconnect plant and controller (see module docstring).
+
+    Args:
+        environment: (K N·m/rad, B N·m·s/rad) of a spring–damper acting on θ_H, i.e. the part
+            of T_H′ that reacts to the handlebar: the rider's arms, and the tyre while its patch
+            sticks. None = the free handlebar of eq (8).
+    """
     if computation_delay_samples not in (0, 1):
         raise ValueError("computation_delay_samples must be 0 or 1")
     if computation_delay_samples and not discrete:
         raise ValueError("a computation delay only exists in the discrete loop")
     plant = actual_plant or config.plant
     Ap, Bp, Cp, _ = plant_state_space(plant)
+    if environment is not None:
+        stiffness, damping = environment
+        Ap = Ap.copy()
+        Ap[3, 2] -= stiffness / plant.loaded.inertia_kgm2
+        Ap[3, 3] -= damping / plant.loaded.inertia_kgm2
     if discrete:
-        Ap, Bp = _zoh(Ap, Bp, config.dt_s)
+        Ap, Bp = zoh(Ap, Bp, config.dt_s)
     Ac, Bc, Cc, Dc = controller_state_space(config, discrete=discrete)
     if abs(Dc[0, 1]) > 0.0:
         raise AssertionError("controller must have no T_M feedthrough")
@@ -133,12 +144,6 @@ def closed_loop(
     return ClosedLoop(A=A, B=B, C=out_x, D=out_u, discrete=discrete, dt_s=config.dt_s if discrete else None)
 
 
-def _zoh(A: Matrix, B: Matrix, dt_s: float) -> tuple[Matrix, Matrix]:
-    n, m = A.shape[0], B.shape[1]
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
-    E = expm(M * dt_s)
-    return E[:n, :n], E[:n, n:]
 
 
 @dataclass(frozen=True)
@@ -254,7 +259,7 @@ def loop_gain(config: AssistConfig, f_hz: NDArray[np.float64], discrete: bool, a
         return np.zeros(len(f_hz), dtype=complex)
     Ap, Bp, Cp, _ = plant_state_space(plant)
     if discrete:
-        Ap, Bp = _zoh(Ap, Bp, config.dt_s)
+        Ap, Bp = zoh(Ap, Bp, config.dt_s)
     Ac, Bc, Cc, Dc = controller_state_space(config, discrete=discrete)
     f = np.asarray(f_hz, dtype=float)
     pts = np.exp(2j * np.pi * f * config.dt_s) if discrete else 2j * np.pi * f

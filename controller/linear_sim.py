@@ -14,10 +14,9 @@ from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import expm
 
 from controller.assist import AssistConfig, AssistController
-from controller.models import ideal_state_space, plant_state_space
+from controller.models import ideal_state_space, plant_state_space, zoh
 from controller.params import PlantParams
 
 Array = NDArray[np.float64]
@@ -51,12 +50,6 @@ class LinearRun:
     rider_torque_est_nm: Array
 
 
-def _zoh(A: Array, B: Array, dt_s: float) -> tuple[Array, Array]:
-    n, m = A.shape[0], B.shape[1]
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
-    E = expm(M * dt_s)
-    return E[:n, :n], E[:n, n:]
 
 
 def _simulate_lti(Ad: Array, Bd: Array, c: Array, u: Array) -> Array:
@@ -91,11 +84,11 @@ def simulate(
     plant = actual_plant or config.plant
 
     Ai, Bi, Ci, _ = ideal_state_space(plant)
-    Aid, Bid = _zoh(Ai, Bi, dt)
+    Aid, Bid = zoh(Ai, Bi, dt)
     theta_ideal = _simulate_lti(Aid, Bid, Ci[0], torque[:, None])
 
     Ap, Bp, Cp, _ = plant_state_space(plant)
-    Apd, Bpd = _zoh(Ap, Bp, dt)
+    Apd, Bpd = zoh(Ap, Bp, dt)
     theta_loaded = _simulate_lti(Apd, Bpd, Cp[0], np.column_stack([np.zeros(n), torque]))
 
     controller = AssistController(config)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import expm
 
 from controller.params import HandlebarParams, PlantParams
 from controller.sections import Matrix, SectionSpec
@@ -95,3 +96,12 @@ def ideal_state_space(params: PlantParams) -> tuple[Matrix, Matrix, Matrix, Matr
     A = np.array([[0.0, 1.0], [0.0, -cr / jr]])
     B = np.array([[0.0], [1.0 / jr]])
     return A, B, np.array([[1.0, 0.0]]), np.zeros((1, 1))
+
+
+def zoh(A: Matrix, B: Matrix, dt_s: float) -> tuple[Matrix, Matrix]:
+    """Exact discretisation of ẋ = A·x + B·u for inputs held over each period dt_s (s)."""
+    n, m = A.shape[0], B.shape[1]
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = expm(M * dt_s)
+    return E[:n, :n], E[:n, n:]

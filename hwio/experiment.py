@@ -18,10 +18,9 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-from scipy.linalg import expm
 
-from controller.assist import AssistConfig, AssistController, AssistMode, controller_state_space
-from controller.models import plant_state_space
+from controller.analysis import closed_loop
+from controller.assist import AssistConfig, AssistController, AssistMode
 from hwio.base import BikeIO, SensorSample
 from hwio.sim import SimBike
 
@@ -132,26 +131,8 @@ def coupled_loop_pole_radius(config: AssistConfig, stiffness_nm_per_rad: float, 
     tyre's torsional stiffness (T_H′ = −K·θ_H − B·θ̇_H). Above 1 the loop is unstable.
     The plant is ZOH-discretised at the controller period; no friction, no saturation.
     """
-    plant = config.plant
-    A, B, C, _ = plant_state_space(plant)
-    A = A.copy()
-    A[3, 2] -= stiffness_nm_per_rad / plant.loaded.inertia_kgm2
-    A[3, 3] -= damping_nms_per_rad / plant.loaded.inertia_kgm2
-    n = A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n], M[:n, n:] = A, B[:, :1]
-    E = expm(M * config.dt_s)
-    Ad, Bd = E[:n, :n], E[:n, n:]
-    Ac, Bc, Cc, Dc = controller_state_space(config)
-    theta = C[0]
-    torque_from_plant = Dc[0, 0] * theta  # T_M = Cc·x_c + Dc[θ]·θ_H (no feedthrough from T_M)
-    m = Ac.shape[0]
-    closed = np.zeros((n + m, n + m))
-    closed[:n, :n] = Ad + Bd @ torque_from_plant[None, :]
-    closed[:n, n:] = Bd @ Cc[0][None, :]
-    closed[n:, :n] = np.outer(Bc[:, 0], theta) + np.outer(Bc[:, 1], torque_from_plant)
-    closed[n:, n:] = Ac + np.outer(Bc[:, 1], Cc[0])
-    return float(max(abs(np.linalg.eigvals(closed))))
+    loop = closed_loop(config, discrete=True, environment=(stiffness_nm_per_rad, damping_nms_per_rad))
+    return float(max(abs(np.linalg.eigvals(loop.A))))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -117,3 +117,27 @@ def test_computation_delay_costs_margin() -> None:
     delayed = stability(config, computation_delay_samples=1)["discrete"]
     assert len(delayed.poles) == len(no_delay.poles) + 1
     assert delayed.stability_margin < no_delay.stability_margin
+
+
+@pytest.mark.parametrize("stiffness", [0.0, 20.0, 60.0, 200.0])
+def test_passive_environment_keeps_the_unassisted_loop_stable(stiffness: float) -> None:
+    """A spring–damper on the handlebar (arms, stuck tyre) is passive: without feedback the
+    loop must stay stable whatever its stiffness (and the rigid-body pole goes away)."""
+    config = AssistConfig(mode=AssistMode.OFF)
+    report = pole_report(closed_loop(config, discrete=True, environment=(stiffness, 6.0)))
+    assert report.stable
+    assert report.rigid_body_poles == (1 if stiffness == 0.0 else 0)
+
+
+def test_stiffer_contact_erodes_the_dob_margin() -> None:
+    """The DOB renders a light, barely damped handlebar; the stiffer what it pushes against,
+    the closer (and past) the loop gets to instability: the contact mode √(K/J_R) moves up
+    into Q's band. (Why the demo does not start in `dob`; see README.)"""
+    config = AssistConfig(omega_c_hz=8.0)
+    radii = [
+        max(abs(np.linalg.eigvals(closed_loop(config, discrete=True, environment=(k, 6.0)).A)))
+        for k in (0.0, 20.0, 40.0, 60.0, 100.0)
+    ]
+    assert radii[0] <= 1.0 + 1e-9  # free handlebar: stable (rigid-body pole at 1)
+    assert all(b >= a - 1e-9 for a, b in zip(radii[1:], radii[2:]))
+    assert radii[-1] > 1.0

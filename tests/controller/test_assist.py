@@ -8,6 +8,7 @@ import pytest
 
 from controller.assist import AssistConfig, AssistController, AssistMode
 from controller.linear_sim import simulate, sine_torque
+from controller.models import plant_state_space, zoh
 from controller.params import SpringType, default_params
 from controller.qfilter import QFilter
 
@@ -63,12 +64,10 @@ def test_off_law_commands_nothing_and_proportional_laws_scale() -> None:
 
 def _closed_loop_with_switch(before: AssistConfig, after: AssistConfig, switch_k: int, n: int, naive: bool = False):
     """Linear loop (exact ZOH plant) switching configuration at tick `switch_k`; returns T_M."""
-    from controller.linear_sim import _zoh
-    from controller.models import plant_state_space
 
     def discrete_plant(config: AssistConfig):
         Ap, Bp, Cp, _ = plant_state_space(config.plant)
-        return (*_zoh(Ap, Bp, config.dt_s), Cp)
+        return (*zoh(Ap, Bp, config.dt_s), Cp)
 
     Ad, Bd, Cp = discrete_plant(before)
     controller = AssistController(before)
@@ -200,11 +199,9 @@ def test_small_retune_moves_nothing_even_with_transients_in_the_filters(new_fc: 
     config = AssistConfig(omega_c_hz=8.0, mode=AssistMode.OFF)
     controller = AssistController(config)
     rng = np.random.default_rng(5)
-    from controller.linear_sim import _zoh
-    from controller.models import plant_state_space
-
+    
     Ap, Bp, Cp, _ = plant_state_space(config.plant)
-    Ad, Bd = _zoh(Ap, Bp, config.dt_s)
+    Ad, Bd = zoh(Ap, Bp, config.dt_s)
     x = np.zeros(4)
     estimates = []
     switch_k = 3000

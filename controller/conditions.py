@@ -1,0 +1,261 @@
+"""The experiment conditions of the paper's Section VI, plus a slalom and a frequency-response run.
+
+Pure data and pure functions (no I/O, no threads): what a condition *is* — the front-seat load,
+the assist law, the simulated rider and the extra simulation knobs — and the excitation signal of
+the experimental frequency response. The server's experiment engine (`server/experiments.py`)
+turns a `ConditionSpec` into configuration and simulation changes on the running loop.
+
+    "1"       no mass,  assist off             paper: rider torque −3 … 4 N·m
+    "2"       10 kg,    assist off             paper: −3 … 6 N·m
+    "3"       10 kg,    assist on (DOB at the current ω_c, or a chosen law)
+                                               paper: back within condition 1's range
+    "slalom"  10 kg,    assist on, riding at 1.5 m/s with a ±20° sine aim (roll from the backend)
+    "frf"     10 kg,    assist on, an open-loop rider-torque chirp (sim only), friction and tyre
+                        scrub switched off so the loop is the linear one the model describes
+
+On the real (CAN) bike the mass is a label the operator states; only the assist law is applied.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
+
+PAPER_RANGES_NM: dict[str, tuple[float, float]] = {"1": (-3.0, 4.0), "2": (-3.0, 6.0), "3": (-3.0, 4.0)}
+"""Measured rider-torque ranges of the paper (N·m); condition 3's is 'within condition 1's'."""
+
+CALIBRATED_ALTERNATING: dict[str, float] = {"amplitude_deg": 30.0, "ccw_stroke_s": 1.2, "cw_stroke_s": 2.5, "dwell_s": 0.5}
+"""The calibrated Section VI rider of docs/hwio.md (same values as hwio.sim.CALIBRATED_ALTERNATING)."""
+
+DEFAULT_DURATION_S = 12.0
+"""Length of a named condition, s (the first `settle_s` are recorded but not analysed)."""
+DEFAULT_SETTLE_S = 2.0
+"""Start-up transient left out of the analysis, s (as in hwio/experiment.py)."""
+
+NAMED = ("1", "2", "3", "slalom", "frf")
+ASSISTED = frozenset({"3", "slalom", "frf"})
+"""Named conditions whose assist law the request may choose (1 and 2 are 'assist off' by definition)."""
+
+
+@dataclass(frozen=True)
+class ChirpExcitation:
+    """A logarithmic rider-torque chirp f0 → f1 over `period_s`, repeated, faded in over `ramp_s`.
+
+    Attributes:
+        amplitude_nm: peak torque, N·m (small: the loop must stay linear and the motor far from
+            its limits — the DOB's T_M/T_H reaches ~6 at 0.5 Hz).
+        f0_hz, f1_hz: start and end frequency, Hz (0 < f0 < f1).
+        period_s: one sweep, s; the Welch segment of the estimate is one period.
+        ramp_s: linear fade-in of the amplitude, s.
+        amplitude_exponent: the amplitude grows as (f/f0)^p with the instantaneous frequency f.
+            p = 1 keeps the assist torque roughly level over the sweep (T_M/T_H of the DOB falls
+            like 1/f) and lifts θ_H above the encoder's 0.63 mrad quantum at the top of the band
+            (θ_H/T_H falls like 1/f² … 1/f³); p = 0 is a constant-amplitude chirp.
+    """
+
+    amplitude_nm: float = 0.1
+    f0_hz: float = 0.3
+    f1_hz: float = 4.0
+    period_s: float = 10.0
+    ramp_s: float = 1.0
+    amplitude_exponent: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.amplitude_nm) and 0.0 < self.amplitude_nm <= 5.0):
+            raise ValueError(f"amplitude_nm must be within (0, 5] N·m, got {self.amplitude_nm!r}")
+        if not (math.isfinite(self.f0_hz) and math.isfinite(self.f1_hz) and 0.0 < self.f0_hz < self.f1_hz <= 100.0):
+            raise ValueError(f"need 0 < f0_hz < f1_hz ≤ 100 Hz, got {self.f0_hz!r}, {self.f1_hz!r}")
+        if not (math.isfinite(self.period_s) and 1.0 <= self.period_s <= 600.0):
+            raise ValueError(f"period_s must be within 1…600 s, got {self.period_s!r}")
+        if not (math.isfinite(self.ramp_s) and 0.0 <= self.ramp_s <= 60.0):
+            raise ValueError(f"ramp_s must be within 0…60 s, got {self.ramp_s!r}")
+        if not (math.isfinite(self.amplitude_exponent) and 0.0 <= self.amplitude_exponent <= 2.0):
+            raise ValueError(f"amplitude_exponent must be within 0…2, got {self.amplitude_exponent!r}")
+        if self.amplitude_nm * (self.f1_hz / self.f0_hz) ** self.amplitude_exponent > 20.0:
+            raise ValueError("the chirp's top amplitude amplitude_nm·(f1/f0)^amplitude_exponent exceeds 20 N·m")
+
+    def params(self) -> dict[str, float]:
+        """The keyword parameters of the "torque_chirp" rider profile."""
+        return {"amplitude_nm": self.amplitude_nm, "f0_hz": self.f0_hz, "f1_hz": self.f1_hz,
+                "period_s": self.period_s, "ramp_s": self.ramp_s, "amplitude_exponent": self.amplitude_exponent}
+
+
+def torque_chirp(t_s: float, amplitude_nm: float = 0.1, f0_hz: float = 0.3, f1_hz: float = 4.0,
+                 period_s: float = 10.0, ramp_s: float = 1.0, amplitude_exponent: float = 1.0) -> float:
+    """Rider torque of the repeated logarithmic chirp at time t_s (s since the run start), N·m.
+
+    Phase within a sweep τ ∈ [0, T): φ(τ) = 2π·f0·T/ln(f1/f0)·((f1/f0)^(τ/T) − 1), so the
+    instantaneous frequency f(τ) = f0·(f1/f0)^(τ/T) goes from f0 to f1 exponentially; the
+    amplitude is amplitude_nm·(f/f0)^amplitude_exponent. Zero before t = 0.
+    """
+    if t_s < 0.0:
+        return 0.0
+    tau = t_s % period_s
+    ratio = math.log(f1_hz / f0_hz)
+    growth = math.exp(tau / period_s * ratio)  # f(τ)/f0
+    phase = 2.0 * math.pi * f0_hz * period_s / ratio * (growth - 1.0)
+    fade = min(t_s / ramp_s, 1.0) if ramp_s > 0.0 else 1.0
+    return amplitude_nm * fade * growth**amplitude_exponent * math.sin(phase)
+
+
+@dataclass(frozen=True)
+class ConditionSpec:
+    """One condition as the engine runs it.
+
+    Attributes:
+        name: "1", "2", "3", "slalom", "frf" or "custom".
+        label: human-readable description.
+        mass_kg: front-seat load, kg (a sim knob; a label on the real bike).
+        assist_mode: "off", "proportional", "proportional_estimated" or "dob".
+        omega_c_hz: Q cut-off, Hz (None = leave the running value).
+        proportional_gain: K_p of the proportional laws (None = leave the running value).
+        spring: spring set of controller and sim, "A"/"B" (None = leave as is).
+        rider_profile, rider_params: the simulated rider (hwio.rider).
+        sim_knobs: further SimBike knobs (ground={...}, dry_friction_scale, …) for this condition.
+        duration_s: recorded length, s.
+        settle_s: start-up part left out of the analysis, s.
+        excitation: the torque chirp of an "frf" condition, else None.
+        paper_range_nm: the paper's rider-torque range, N·m, where it reports one.
+        sim_only: refuse on a backend without sim knobs (the frf needs an injected rider torque).
+    """
+
+    name: str
+    label: str
+    mass_kg: float
+    assist_mode: str
+    omega_c_hz: float | None = None
+    proportional_gain: float | None = None
+    spring: str | None = None
+    rider_profile: str = "alternating_30deg"
+    rider_params: Mapping[str, Any] = field(default_factory=lambda: dict(CALIBRATED_ALTERNATING))
+    sim_knobs: Mapping[str, Any] = field(default_factory=dict)
+    duration_s: float = DEFAULT_DURATION_S
+    settle_s: float = DEFAULT_SETTLE_S
+    excitation: ChirpExcitation | None = None
+    paper_range_nm: tuple[float, float] | None = None
+    sim_only: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and 0.1 <= self.duration_s <= 600.0):
+            raise ValueError(f"duration_s must be within 0.1…600 s, got {self.duration_s!r}")
+        if not (math.isfinite(self.settle_s) and 0.0 <= self.settle_s < self.duration_s):
+            raise ValueError(f"settle_s must be within 0…duration_s, got {self.settle_s!r}")
+        if not (math.isfinite(self.mass_kg) and 0.0 <= self.mass_kg <= 40.0):
+            raise ValueError(f"mass_kg must be within 0…40 kg, got {self.mass_kg!r}")
+
+    def config_changes(self) -> dict[str, Any]:
+        """The changes for LoopRunner.request_config_change (fields left None are not touched)."""
+        out: dict[str, Any] = {"assist_mode": self.assist_mode}
+        if self.omega_c_hz is not None:
+            out["omega_c_hz"] = self.omega_c_hz
+        if self.proportional_gain is not None:
+            out["proportional_gain"] = self.proportional_gain
+        if self.spring is not None:
+            out["spring"] = self.spring
+        return out
+
+    def sim_changes(self) -> dict[str, Any]:
+        """The SimBike knobs of this condition (mass, rider, spring, extras); rider time not yet shifted."""
+        out: dict[str, Any] = {"mass_kg": self.mass_kg, "rider_profile": self.rider_profile,
+                               "rider_params": dict(self.rider_params)}
+        if self.spring is not None:
+            out["spring"] = self.spring
+        out.update({k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.sim_knobs.items()})
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready description (for run metadata and the REST status)."""
+        return {
+            "name": self.name, "label": self.label, "mass_kg": self.mass_kg, "assist_mode": self.assist_mode,
+            "omega_c_hz": self.omega_c_hz, "proportional_gain": self.proportional_gain, "spring": self.spring,
+            "rider_profile": self.rider_profile, "rider_params": dict(self.rider_params),
+            "sim_knobs": {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in self.sim_knobs.items()},
+            "duration_s": self.duration_s, "settle_s": self.settle_s,
+            "excitation": self.excitation.params() if self.excitation else None,
+            "paper_range_nm": list(self.paper_range_nm) if self.paper_range_nm else None,
+        }
+
+
+def named_condition(
+    name: str,
+    *,
+    assist_mode: str | None = None,
+    omega_c_hz: float | None = None,
+    proportional_gain: float | None = None,
+    duration_s: float | None = None,
+    excitation: ChirpExcitation | None = None,
+) -> ConditionSpec:
+    """A named condition; the law overrides apply to the assisted ones ("3", "slalom", "frf") only.
+
+    Raises ValueError for an unknown name or a law override on condition 1 or 2.
+    """
+    if name not in NAMED:
+        raise ValueError(f"unknown condition {name!r}; known: {list(NAMED)}")
+    if name not in ASSISTED and (assist_mode is not None or omega_c_hz is not None or proportional_gain is not None):
+        raise ValueError(f"condition {name} is 'assist off' by definition; the law can be chosen for {sorted(ASSISTED)}")
+    law = {"assist_mode": assist_mode or "dob", "omega_c_hz": omega_c_hz, "proportional_gain": proportional_gain}
+    law_text = _law_text(law["assist_mode"], omega_c_hz, proportional_gain)
+    if name == "1":
+        spec = ConditionSpec("1", "condition 1: no mass, assist off", 0.0, "off", paper_range_nm=PAPER_RANGES_NM["1"])
+    elif name == "2":
+        spec = ConditionSpec("2", "condition 2: 10 kg, assist off", 10.0, "off", paper_range_nm=PAPER_RANGES_NM["2"])
+    elif name == "3":
+        spec = ConditionSpec("3", f"condition 3: 10 kg, {law_text}", 10.0, paper_range_nm=PAPER_RANGES_NM["3"], **law)
+    elif name == "slalom":
+        spec = ConditionSpec(
+            "slalom", f"slalom: 10 kg, 1.5 m/s, ±20° at 0.5 Hz, {law_text}", 10.0,
+            rider_profile="sine", rider_params={"amplitude_deg": 20.0, "freq_hz": 0.5},
+            sim_knobs={"ground": {"speed_m_s": 1.5}}, **law,
+        )
+    else:
+        exc = excitation or ChirpExcitation()
+        spec = ConditionSpec(
+            "frf", f"frequency response: 10 kg, torque chirp {exc.f0_hz:g}–{exc.f1_hz:g} Hz, {law_text}",
+            10.0, rider_profile="torque_chirp", rider_params=exc.params(),
+            # the model is linear and has no ground torque: switch off dry friction and the tyre scrub
+            sim_knobs={"dry_friction_scale": 0.0, "ground": {"scrub_lever_m": 0.0}},
+            duration_s=DEFAULT_SETTLE_S + 3.0 * exc.period_s, excitation=exc, sim_only=True, **law,
+        )
+    if duration_s is not None:
+        spec = replace(spec, duration_s=duration_s, settle_s=min(spec.settle_s, 0.5 * duration_s))
+    return spec
+
+
+def _law_text(mode: str, omega_c_hz: float | None, gain: float | None) -> str:
+    """'DOB ω_c 8 Hz', 'proportional K_p 1', 'assist off' … for labels."""
+    if mode == "off":
+        return "assist off"
+    if mode == "dob":
+        return f"DOB ω_c {omega_c_hz:g} Hz" if omega_c_hz is not None else "DOB (running ω_c)"
+    return f"{mode} K_p {gain:g}" if gain is not None else f"{mode} (running K_p)"
+
+
+def custom_condition(
+    *,
+    mass_kg: float,
+    assist_mode: str,
+    omega_c_hz: float | None = None,
+    proportional_gain: float | None = None,
+    spring: str | None = None,
+    rider_profile: str = "alternating_30deg",
+    rider_params: Mapping[str, Any] | None = None,
+    duration_s: float = DEFAULT_DURATION_S,
+    settle_s: float | None = None,
+    sim_knobs: Mapping[str, Any] | None = None,
+) -> ConditionSpec:
+    """A user-defined condition (validated here for ranges; the sim validates the rider and knobs)."""
+    if rider_params is None:
+        rider_params = dict(CALIBRATED_ALTERNATING) if rider_profile == "alternating_30deg" else {}
+    settle = min(DEFAULT_SETTLE_S, 0.5 * duration_s) if settle_s is None else settle_s
+    return ConditionSpec(
+        "custom", f"custom: {mass_kg:g} kg, {_law_text(assist_mode, omega_c_hz, proportional_gain)}", mass_kg, assist_mode,
+        omega_c_hz=omega_c_hz, proportional_gain=proportional_gain, spring=spring,
+        rider_profile=rider_profile, rider_params=dict(rider_params), sim_knobs=dict(sim_knobs or {}),
+        duration_s=duration_s, settle_s=settle,
+    )
+
+
+def within(range_nm: tuple[float, float], reference_nm: tuple[float, float], tol_nm: float) -> bool:
+    """True when `range_nm` lies inside `reference_nm` widened by `tol_nm` on both sides (N·m)."""
+    return range_nm[0] >= reference_nm[0] - tol_nm and range_nm[1] <= reference_nm[1] + tol_nm
