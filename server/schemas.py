@@ -201,6 +201,12 @@ class PoleReportOut(BaseModel):
 class StabilityOut(BaseModel):
     continuous: PoleReportOut
     discrete: PoleReportOut
+    against_contact: PoleReportOut = Field(
+        description="The discrete loop with a spring–damper on the handlebar (rider's arms plus a stuck tyre patch, "
+        "contact_stiffness_nm_per_rad / contact_damping_nms_per_rad): informative, not part of the guard."
+    )
+    contact_stiffness_nm_per_rad: float
+    contact_damping_nms_per_rad: float
     omega_c_hz: float
     spring: str
     assist_mode: str

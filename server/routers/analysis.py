@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 
-from controller.analysis import frequency_response, stability
+from controller.analysis import closed_loop, frequency_response, pole_report, stability
 from controller.assist import AssistConfig
 from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN
 from server.deps import RunnerDep
@@ -78,13 +78,29 @@ def get_frequency_response(
     summary="Closed-loop poles: continuous design (s-plane, rad/s) and discrete loop as run (z-plane)",
 )
 def get_stability(
-    runner: RunnerDep, omega_c_hz: OmegaQ = None, spring: SpringQ = None, assist_mode: ModeQ = None
+    runner: RunnerDep,
+    omega_c_hz: OmegaQ = None,
+    spring: SpringQ = None,
+    assist_mode: ModeQ = None,
+    contact_stiffness_nm_per_rad: Annotated[
+        float, Query(ge=0.0, le=1e4, allow_inf_nan=False, description="Environment stiffness on θ_H, N·m/rad "
+                     "(default: the simulated tyre's 40 + the rider's 20).")
+    ] = 60.0,
+    contact_damping_nms_per_rad: Annotated[
+        float, Query(ge=0.0, le=1e3, allow_inf_nan=False, description="Environment damping, N·m·s/rad (the rider's arms).")
+    ] = 6.0,
 ) -> dict[str, Any]:
     cfg = _config(runner, omega_c_hz, spring, assist_mode)
     reports = stability(cfg)
+    contact = pole_report(
+        closed_loop(cfg, discrete=True, environment=(contact_stiffness_nm_per_rad, contact_damping_nms_per_rad))
+    )
     return {
         "continuous": pole_report_dict(reports["continuous"]),
         "discrete": pole_report_dict(reports["discrete"], cfg.sample_hz),
+        "against_contact": pole_report_dict(contact, cfg.sample_hz),
+        "contact_stiffness_nm_per_rad": contact_stiffness_nm_per_rad,
+        "contact_damping_nms_per_rad": contact_damping_nms_per_rad,
         "omega_c_hz": cfg.omega_c_hz,
         "spring": cfg.spring,
         "assist_mode": cfg.mode.value,

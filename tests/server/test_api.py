@@ -272,11 +272,19 @@ def test_analysis_endpoints(sim_server: LiveServer) -> None:
     assert st["discrete"]["stable"] is True and st["discrete"]["sample_hz"] == 1000.0
     assert st["discrete"]["max_abs"] >= 0.99 and all(len(p) == 2 for p in st["discrete"]["poles"])
     assert st["continuous"]["stable"] is True
+    # The free handlebar is stable at 8 Hz, but against the stuck-tyre contact it is not, and
+    # with the contact removed (K = 0) the contact report is the free loop again.
+    assert st["against_contact"]["stable"] is False and st["contact_stiffness_nm_per_rad"] == 60.0
+    free = c.get("/api/analysis/stability", params={"contact_stiffness_nm_per_rad": 0,
+                                                    "contact_damping_nms_per_rad": 0}).json()
+    assert free["against_contact"]["max_abs"] == pytest.approx(free["discrete"]["max_abs"], abs=1e-12)
+    off = c.get("/api/analysis/stability", params={"assist_mode": "off"}).json()
+    assert off["against_contact"]["stable"] is True  # a passive contact cannot destabilise no assist
     st = c.get("/api/analysis/stability", params={"omega_c_hz": 25, "spring": "B"}).json()
     assert st["discrete"]["stable"] is False
     assert st["discrete"]["least_stable"]["abs"] > 1.0
     for params in ({"omega_c_hz": "nan"}, {"omega_c_hz": 0.1}, {"spring": "Z"}, {"n": 1}, {"n": 100000},
-                   {"f_min_hz": 10, "f_max_hz": 1}, {"f_min_hz": -1}):
+                   {"f_min_hz": 10, "f_max_hz": 1}, {"f_min_hz": -1}, {"contact_stiffness_nm_per_rad": -1}):
         path = "/api/analysis/frequency-response" if set(params) & {"n", "f_min_hz"} else "/api/analysis/stability"
         assert c.get(path, params=params).status_code == 422, params
 

@@ -277,7 +277,13 @@ function renderVerdict(s, omega) {
   const pole = ls.pole ? cplx(ls.pole) : "?";
   const poleText = "least-stable pole z = " + pole + " (|z| = " + num(ls.abs, 6) + ", " + num(ls.freq_hz, 2) +
     " Hz, ζ = " + num(ls.damping, 4) + ")";
-  const contText = "continuous design " + (c.stable ? "stable" : "UNSTABLE");
+  let contText = "continuous design " + (c.stable ? "stable" : "UNSTABLE");
+  const k = s.against_contact;
+  if (k) {
+    // Not part of the guard: the same loop pushing against the rider's arms and a stuck tyre.
+    contText += "; against a stuck tyre (K " + num(s.contact_stiffness_nm_per_rad, 0) + " N·m/rad) " +
+      (k.stable ? "stable" : "UNSTABLE (|z| = " + num(k.max_abs, 5) + ")");
+  }
   const el = $("verdict");
   if (d.stable) {
     el.textContent = "Stable at ω_c = " + omega + " Hz — discrete loop at " + d.sample_hz + " Hz: " + poleText + "; " + contText;
