@@ -12,6 +12,8 @@ turns a `ConditionSpec` into configuration and simulation changes on the running
     "slalom"  10 kg,    assist on, riding at 1.5 m/s with a ±20° sine aim (roll from the backend)
     "frf"     10 kg,    assist on, an open-loop rider-torque chirp (sim only), friction and tyre
                         scrub switched off so the loop is the linear one the model describes
+    "frf_assist"        the same chirp injected into the assist path instead (added to the motor
+                        torque after the limiter; sim and real bike), hands off the bar
 
 On the real (CAN) bike the mass is a label the operator states; only the assist law is applied.
 """
@@ -33,8 +35,8 @@ DEFAULT_DURATION_S = 12.0
 DEFAULT_SETTLE_S = 2.0
 """Start-up transient left out of the analysis, s (as in hwio/experiment.py)."""
 
-NAMED = ("1", "2", "3", "slalom", "frf")
-ASSISTED = frozenset({"3", "slalom", "frf"})
+NAMED = ("1", "2", "3", "slalom", "frf", "frf_assist")
+ASSISTED = frozenset({"3", "slalom", "frf", "frf_assist"})
 """Named conditions whose assist law the request may choose (1 and 2 are 'assist off' by definition)."""
 
 
@@ -118,6 +120,8 @@ class ConditionSpec:
         excitation: the torque chirp of an "frf" condition, else None.
         paper_range_nm: the paper's rider-torque range, N·m, where it reports one.
         sim_only: refuse on a backend without sim knobs (the frf needs an injected rider torque).
+        injection: where the excitation enters: "rider" (the sim's rider torque) or "assist"
+            (added to the motor torque by the runner, runner.set_excitation).
     """
 
     name: str
@@ -135,6 +139,7 @@ class ConditionSpec:
     excitation: ChirpExcitation | None = None
     paper_range_nm: tuple[float, float] | None = None
     sim_only: bool = False
+    injection: str = "rider"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and 0.1 <= self.duration_s <= 600.0):
@@ -174,6 +179,7 @@ class ConditionSpec:
             "duration_s": self.duration_s, "settle_s": self.settle_s,
             "excitation": self.excitation.params() if self.excitation else None,
             "paper_range_nm": list(self.paper_range_nm) if self.paper_range_nm else None,
+            "injection": self.injection if self.excitation else None,
         }
 
 
@@ -207,6 +213,14 @@ def named_condition(
             "slalom", f"slalom: 10 kg, 1.5 m/s, ±20° at 0.5 Hz, {law_text}", 10.0,
             rider_profile="sine", rider_params={"amplitude_deg": 20.0, "freq_hz": 0.5},
             sim_knobs={"ground": {"speed_m_s": 1.5}}, **law,
+        )
+    elif name == "frf_assist":
+        exc = excitation or ChirpExcitation()
+        spec = ConditionSpec(
+            "frf_assist", f"assist-path frequency response: 10 kg, torque chirp {exc.f0_hz:g}–{exc.f1_hz:g} Hz on T_M, {law_text}",
+            10.0, rider_profile="torque_sine", rider_params={"amplitude_nm": 0.0},  # hands off the bar
+            sim_knobs={"dry_friction_scale": 0.0, "ground": {"scrub_lever_m": 0.0}},
+            duration_s=DEFAULT_SETTLE_S + 3.0 * exc.period_s, excitation=exc, injection="assist", **law,
         )
     else:
         exc = excitation or ChirpExcitation()

@@ -196,7 +196,22 @@ def torque_sine_profile(amplitude_nm: float = 0.02, freq_hz: float = 0.2, ramp_s
     return lambda t: amp * (min(t / ramp, 1.0) if ramp > 0.0 else 1.0) * math.sin(w * t)
 
 
-TORQUE_PROFILES: dict[str, Callable[..., TorqueFn]] = {"torque_sine": torque_sine_profile}
+def torque_chirp_profile(
+    amplitude_nm: float = 0.1, f0_hz: float = 0.3, f1_hz: float = 4.0, period_s: float = 10.0, ramp_s: float = 1.0,
+    amplitude_exponent: float = 1.0,
+) -> TorqueFn:
+    """Repeated logarithmic torque chirp f0 → f1 (controller.conditions.torque_chirp), N·m: the
+    excitation of the experimental frequency response."""
+    from controller.conditions import ChirpExcitation, torque_chirp  # pure; imported late to keep hwio light
+
+    exc = ChirpExcitation(amplitude_nm=_finite("amplitude_nm", amplitude_nm), f0_hz=_finite("f0_hz", f0_hz),
+                          f1_hz=_finite("f1_hz", f1_hz), period_s=_finite("period_s", period_s), ramp_s=_finite("ramp_s", ramp_s),
+                          amplitude_exponent=_finite("amplitude_exponent", amplitude_exponent))
+    params = exc.params()
+    return lambda t: torque_chirp(t, **params)
+
+
+TORQUE_PROFILES: dict[str, Callable[..., TorqueFn]] = {"torque_sine": torque_sine_profile, "torque_chirp": torque_chirp_profile}
 
 PROFILES: dict[str, Callable[..., ProfileFn]] = {
     "hold": hold_profile,
@@ -250,6 +265,10 @@ class Rider:
     """The simulated rider as the sim sees it: T_H at (t, θ_H, ω_H), and the aim if there is one.
 
     An aim profile is tracked through the impedance; a torque profile is applied as is.
+
+    The parameter `t0_s` (any profile; s of sim time, default 0) starts the profile at t0_s
+    instead of t = 0: before it an aim rider holds the profile's initial aim and a torque rider
+    applies nothing. An experiment uses it to start a condition at the current sim time.
     """
 
     def __init__(self, name: str, params: Mapping[str, Any] | None, impedance: RiderImpedance) -> None:
@@ -257,6 +276,8 @@ class Rider:
         self.impedance = impedance
         self._torque_fn: TorqueFn | None = None
         self._profile: ProfileFn | None = None
+        params = dict(params or {})
+        self.t0_s = _finite("t0_s", params.pop("t0_s", 0.0), 0.0, 1e9)
         if name in TORQUE_PROFILES:
             try:
                 self._torque_fn = TORQUE_PROFILES[name](**dict(params or {}))
@@ -267,12 +288,15 @@ class Rider:
 
     def torque(self, t_s: float, theta_rad: float, omega_rad_s: float) -> float:
         """T_H, N·m, at time t_s with the handlebar at θ_H (rad), ω_H (rad/s)."""
+        tau = t_s - self.t0_s
         if self._profile is not None:
-            theta_ref, omega_ref = self._profile(t_s)
+            theta_ref, omega_ref = self._profile(tau) if tau >= 0.0 else (self._profile(0.0)[0], 0.0)
             return self.impedance.torque(theta_ref, omega_ref, theta_rad, omega_rad_s)
         assert self._torque_fn is not None
-        return self._torque_fn(t_s)
+        return self._torque_fn(tau) if tau >= 0.0 else 0.0
 
     def aim_rad(self, t_s: float) -> float | None:
         """θ_ref, rad (None for an open-loop torque rider, who aims at nothing)."""
-        return self._profile(t_s)[0] if self._profile is not None else None
+        if self._profile is None:
+            return None
+        return self._profile(max(t_s - self.t0_s, 0.0))[0]

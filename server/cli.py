@@ -4,6 +4,7 @@
     powersteer serve --backend can --can-interface socketcan --can-channel can0 --can-bitrate 500000
     powersteer serve --host 0.0.0.0                   prints a generated token (writes need it)
     powersteer reproduce …                            see server/reproduce.py
+    powersteer report [--duration-s 12] [--out DIR]   conditions 1-3 in the simulator vs the paper (server/experiments_report.py)
     powersteer emulator …                             see hwio/emulator.py
 """
 
@@ -94,6 +95,9 @@ def build_parser(with_reproduce: bool = False) -> argparse.ArgumentParser:
         reproduce.add_parser(sub)
     else:
         sub.add_parser("reproduce", help="regenerate the paper's figures (see `powersteer reproduce --help`)", add_help=False)
+    from server import experiments_report  # light: heavy imports happen inside run()
+
+    experiments_report.add_parser(sub)
     emu = sub.add_parser("emulator", help="run the CAN bike emulator (arguments passed to hwio.emulator)", add_help=False)
     emu.add_argument("emulator_args", nargs=argparse.REMAINDER)
     return parser
@@ -119,6 +123,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("powersteer: server.reproduce is not available", file=sys.stderr)
             return 2
         return int(reproduce.run(args) or 0)
+    if args.command == "report":
+        from server import experiments_report
+
+        return int(experiments_report.run(args) or 0)
     parser.error(f"unknown command {args.command!r}")
     return 2
 

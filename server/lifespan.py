@@ -12,6 +12,7 @@ import importlib
 import importlib.util
 import logging
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any, AsyncIterator, Callable
 
 from fastapi import FastAPI
@@ -92,6 +93,32 @@ def start_view(runner: LoopRunner, settings: Settings) -> Any | None:
         return None
 
 
+def start_experiments(runner: LoopRunner, settings: Settings) -> tuple[Any, Any]:
+    """The experiment engine and the always-on capture buffer (server/experiments*.py)."""
+    from server.experiments import ExperimentManager
+    from server.experiments_can import can_logger_factory
+    from server.experiments_capture import CaptureService
+
+    data_dir = Path(settings.data_dir)
+    manager = ExperimentManager(runner, data_dir, can_logger=can_logger_factory(settings) if settings.backend == "can" else None)
+    captures = None
+    if settings.captures_enabled:
+        captures = CaptureService(runner, data_dir / "captures", settings.capture_seconds, settings.capture_post_s)
+        captures.start()
+    return manager, captures
+
+
+def stop_experiments(manager: Any, captures: Any) -> None:
+    """Cancel a running experiment (restoring the configuration), then save pending captures."""
+    for closer in (getattr(manager, "close", None), getattr(captures, "close", None)):
+        if closer is None:
+            continue
+        try:
+            closer()
+        except Exception:  # noqa: BLE001 - shutting down anyway
+            log.exception("experiment engine / capture buffer failed to stop")
+
+
 def make_lifespan(settings: Settings, backend_factory: BackendFactory | None = None) -> Callable[[FastAPI], Any]:
     """The app's lifespan: open backend → start runner → start view; reverse on shutdown."""
 
@@ -101,6 +128,8 @@ def make_lifespan(settings: Settings, backend_factory: BackendFactory | None = N
         runner = build_runner(settings, backend)
         runner.start()
         app.state.runner = runner
+        experiments, captures = start_experiments(runner, settings)
+        app.state.experiments, app.state.captures = experiments, captures
         view = start_view(runner, settings)
         app.state.view = view
         try:
@@ -111,6 +140,9 @@ def make_lifespan(settings: Settings, backend_factory: BackendFactory | None = N
                     view.stop()
                 except Exception:  # noqa: BLE001
                     log.exception("live view failed to stop")
+            # before the loop stops: a running experiment restores the configuration through it
+            stop_experiments(experiments, captures)
+            app.state.experiments = app.state.captures = None
             runner.stop()
             app.state.runner = None
 

@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse
 
 from server.auth import resolve_token
 from server.lifespan import BackendFactory, make_lifespan
-from server.routers import analysis, config, safety, sim, state, status
+from server.routers import analysis, captures, config, experiments, safety, sim, state, status
 from server.runner import ChangeRefused
 from server.settings import Settings
 
@@ -63,9 +63,11 @@ def create_app(settings: Settings | None = None, backend_factory: BackendFactory
     )
     app.state.settings = settings
     app.state.runner = None
+    app.state.experiments = None
+    app.state.captures = None
     app.add_exception_handler(ChangeRefused, _refused)
     app.add_exception_handler(RequestValidationError, _invalid)
-    for module in (config, sim, state, status, analysis, safety):
+    for module in (config, sim, state, status, analysis, safety, experiments, captures):
         app.include_router(module.router)
     from web.dashboard import router as dashboard_router  # the page at / and its static files
 

@@ -35,6 +35,15 @@ CONTRACT (used by server/routers and by web/view.py):
     runner.estop(cause: str) -> dict  enter the safe state; returns status_snapshot()["safety"]
     runner.reset(who: str = "operator") -> dict   leave the safe state (re-entered at once if a cause persists)
     runner.heartbeat() -> None        client heartbeat (only matters when heartbeat_timeout_s is set)
+    runner.attach_sink(sink) / runner.detach_sink(sink)
+                                      sink(row) is called on the LOOP THREAD right after each telemetry
+                                      append (row = the same tuple, FIELDS order, None where absent); it must
+                                      never block (Recorder.offer, CaptureBuffer.push). A sink that raises is
+                                      detached and counted in status "sink_errors".
+    runner.set_excitation(fn | None)  fn(t_s) N·m added to the applied motor torque after the limiter (clipped
+                                      to its magnitude, not in the safe state): the assist-path FRF
+    runner.set_free_run(free: bool) -> bool   switch free-running on/off (sim-paced backends only); returns
+                                      the state in force
     runner.subscribe(callback) -> unsubscribe
                                       callback(kind: str, payload: dict) with kind "config" (payload = new
                                       config dict), "sim" (new sim dict) or "event" (event dict: safe-state
@@ -323,6 +332,12 @@ class LoopRunner:
         self._last_heartbeat = time.monotonic()
         self._loop_error: str | None = None
         self._prev_switch_interval: float | None = None
+        # per-tick sinks (recorders, capture buffer): an immutable tuple swapped by attach/detach,
+        # so the loop thread iterates without a lock
+        self._sinks: tuple[Callable[[tuple[Any, ...]], Any], ...] = ()
+        self._sink_lock = threading.Lock()
+        self.sink_errors = 0
+        self._excitation: Callable[[float], float] | None = None
         # notifications
         self._subscribers: list[Callback] = []
         self._notify_q: queue.SimpleQueue[tuple[str, dict[str, Any]] | None] = queue.SimpleQueue()
@@ -440,6 +455,10 @@ class LoopRunner:
         hb_timeout = self.heartbeat_timeout_s
         tick = 0
         while True:
+            if self.free_run != free:  # set_free_run(): re-read once per tick
+                free = self.free_run
+                next_deadline = perf()  # paced again: start a fresh deadline grid, no catch-up burst
+                prev_start = None
             if not free:
                 self._wait_until(next_deadline)
             start = perf()
@@ -473,11 +492,30 @@ class LoopRunner:
                 applied = core.limiter.step(0.0, inputs.dt_s, safe=True).applied_nm
                 row = (None, None, None, None, None, None, applied, None, None, 1.0)
                 self._loop_error = repr(exc)
+            excitation = self._excitation
+            if excitation is not None and sample is not None and not core.safety.latched:
+                # experimental FRF on the assist path: a known torque added after the limiter (the
+                # law does not know it: it enters the plant like a disturbance at the motor), the
+                # total still clipped to the limiter's magnitude; never in the safe state
+                limit = core.limits.max_abs_nm
+                try:
+                    applied = min(max(applied + float(excitation(sample.t_s)), -limit), limit)
+                except Exception:  # noqa: BLE001 - a broken excitation is dropped, the loop goes on
+                    self._excitation = None
+                row = (*row[:6], applied, *row[7:])  # record the torque actually commanded
             try:
                 backend.write(applied)
             except Exception as exc:  # noqa: BLE001
                 core._enter(SafeCause.BACKEND_ERROR, f"write() raised {exc!r}", inputs.wall_t, None)
             telemetry.append(row)
+            sinks = self._sinks
+            if sinks:
+                for sink in sinks:
+                    try:
+                        sink(row)
+                    except Exception:  # noqa: BLE001 - a broken sink must not stop the loop
+                        self.sink_errors += 1
+                        self.detach_sink(sink)
             end = perf()
             missed = 0
             if free:
@@ -603,6 +641,7 @@ class LoopRunner:
                 "age_s": hb_age,
             },
             "loop_error": self._loop_error,
+            "sink_errors": self.sink_errors,
             "events": [e.as_dict() for e in self.events.recent(50)],
         }
 
@@ -723,6 +762,32 @@ class LoopRunner:
         deadline = time.monotonic() + timeout_s
         while self.timing.ticks < target and time.monotonic() < deadline:
             time.sleep(0.0005)
+
+    # --- per-tick sinks and free-running (any thread) ------------------------------------
+
+    def attach_sink(self, sink: Callable[[tuple[Any, ...]], Any]) -> None:
+        """Call `sink(row)` on the loop thread after every telemetry append (see the contract)."""
+        with self._sink_lock:
+            self._sinks = (*self._sinks, sink)
+
+    def detach_sink(self, sink: Callable[[tuple[Any, ...]], Any]) -> None:
+        """Stop calling `sink` (from the next tick on; no effect if not attached)."""
+        with self._sink_lock:
+            self._sinks = tuple(s for s in self._sinks if s != sink)
+
+    def set_excitation(self, excitation: Callable[[float], float] | None) -> None:
+        """Add `excitation(t_s)` (N·m, backend time t_s) to the applied motor torque from the next
+        tick on, after the limiter, clipped to its magnitude limit, not in the safe state; None = off.
+        For the assist-path frequency response; the telemetry's assist_torque_nm includes it."""
+        self._excitation = excitation
+
+    def set_free_run(self, free: bool) -> bool:
+        """Run as fast as possible (True) or paced in real time (False), from the next tick on.
+
+        Only honoured when the backend is paced by simulation; returns the state in force.
+        """
+        self.free_run = bool(free and self.backend.paced_by_simulation)
+        return self.free_run
 
     # --- notifications ----------------------------------------------------------------
 

@@ -50,3 +50,6 @@ class Settings(BaseSettings):
     telemetry_capacity: int = Field(20_000, ge=100, description="Rows kept in the telemetry ring (20 s at 1 kHz).")
     rt_priority: int | None = Field(None, ge=1, le=99, description="SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE); None = normal scheduling.")
     start_in_safe_state: bool = Field(False, description="Start latched in the safe state (needs POST /api/reset).")
+    capture_seconds: float = Field(10.0, gt=0.0, le=120.0, description="Triggered capture: seconds of history kept in memory before a trigger, s.")
+    capture_post_s: float = Field(1.0, ge=0.0, le=5.0, description="Triggered capture: seconds recorded after the trigger, s.")
+    captures_enabled: bool = Field(True, description="Keep the triggered capture buffer running (saves into data_dir/captures/).")

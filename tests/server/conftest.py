@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import socket
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import httpx
@@ -69,7 +71,14 @@ def start_server(settings: Settings, backend_factory: BackendFactory | None = No
 def test_settings(**overrides: Any) -> Settings:
     """Settings for tests: sim backend, DOB (the law most tests are about), no view, generous
     watchdog (CI machines stall)."""
-    base: dict[str, Any] = {"viser_port": None, "watchdog_s": 1.0, "port": 0, "assist_mode": "dob"}
+    base: dict[str, Any] = {
+        "viser_port": None,
+        "watchdog_s": 1.0,
+        "port": 0,
+        "assist_mode": "dob",
+        # Captures of estop/fault tests and any recording go to a fresh temp dir, not ./data.
+        "data_dir": Path(tempfile.mkdtemp(prefix="powersteer-test-data-")),
+    }
     base.update(overrides)
     return Settings(**base)
 

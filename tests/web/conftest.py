@@ -61,6 +61,7 @@ class LiveServer:
         self.token = token
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = Path(tempfile.gettempdir()) / f"powersteer-web-test-{self.port}.log"
+        self.data_dir = Path(tempfile.mkdtemp(prefix="powersteer-web-data-"))
         self.http = httpx.Client(base_url=self.url, verify=False, timeout=10.0)
 
     @property
@@ -80,7 +81,8 @@ class LiveServer:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
     def start(self) -> "LiveServer":
-        cmd = [sys.executable, "-m", "tests.web.serve", "--port", str(self.port), "--viser-port", str(self.viser_port)]
+        cmd = [sys.executable, "-m", "tests.web.serve", "--port", str(self.port), "--viser-port", str(self.viser_port),
+               "--data-dir", str(self.data_dir)]
         if self.token:
             cmd += ["--token", self.token]
         self._log = open(self.log_path, "wb")

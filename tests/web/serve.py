@@ -18,12 +18,14 @@ def main() -> None:
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--viser-port", type=int, required=True)
     ap.add_argument("--token", default=None)
+    ap.add_argument("--data-dir", default="data")
     args = ap.parse_args()
 
     from server.main import create_app
     from server.settings import Settings
 
-    settings = Settings(host="127.0.0.1", port=args.port, viser_port=args.viser_port, token=args.token or None)
+    settings = Settings(host="127.0.0.1", port=args.port, viser_port=args.viser_port, token=args.token or None,
+                        data_dir=args.data_dir)
     app = create_app(settings)
     uvicorn.run(app, host="127.0.0.1", port=args.port, log_level="warning", lifespan="on")
 

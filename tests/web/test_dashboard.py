@@ -44,7 +44,7 @@ def test_dashboard_loads_without_console_errors(page: Any, live_server: LiveServ
     reset_config(live_server)
     open_dashboard(page, live_server, with_token=False)
     page.wait_for_selector("#verdict.stable", timeout=15_000)
-    page.wait_for_function("document.getElementById('experiments').textContent.includes('not available')")
+    page.wait_for_function("!document.getElementById('experiments').textContent.includes('checking')")
     # The Bode canvas has been drawn on (some non-transparent pixels).
     drawn = page.evaluate(
         """() => { const c = document.getElementById('bode'); const d = c.getContext('2d')

@@ -326,20 +326,6 @@ function updateTokenNote() {
   $("token-note").textContent = ui.requiresToken ? (token() ? "" : "writes need the token") : "no token needed";
 }
 
-async function loadExperiments() {
-  const el = $("experiments");
-  let r;
-  try { r = await api("GET", "/api/experiments"); } catch (_) { r = { ok: false, status: 0 }; }
-  if (r.status === 404 || r.status === 405) { el.textContent = "not available (the experiments API is a later issue)"; return; }
-  if (!r.ok) { el.textContent = "not available (" + r.status + ")"; return; }
-  const items = Array.isArray(r.data) ? r.data : (r.data && (r.data.experiments || r.data.items)) || [];
-  el.replaceChildren();
-  if (!items.length) { el.textContent = "no experiments yet"; return; }
-  const ul = document.createElement("ul");
-  for (const it of items) { const li = document.createElement("li"); li.textContent = typeof it === "string" ? it : (it.name || it.id || JSON.stringify(it)); ul.append(li); }
-  el.append(ul);
-}
-
 function embedView() {
   if (!ui.viewUrl) return;
   const wrap = $("view-frame-wrap");
@@ -369,7 +355,6 @@ function init() {
   $("embed-view").addEventListener("click", embedView);
   window.addEventListener("resize", () => schedulePreview());
   loadViewInfo();
-  loadExperiments();
   pollConfig();
   pollState();
   pollStatus();

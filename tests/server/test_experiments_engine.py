@@ -1,0 +1,207 @@
+"""The experiment engine in-process (a real LoopRunner over the real SimBike): overflow accounting
+through the runner's sink hook, the sink hook itself, free-run switching, conditions, the rider shift."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.assist import AssistConfig
+from controller.conditions import ChirpExcitation, custom_condition, named_condition, torque_chirp
+from controller.limiter import LimiterConfig
+from hwio.rider import Rider, RiderImpedance
+from hwio.sim import SimBike
+from server.experiments import ExperimentManager, RowBuffer
+from server.experiments_analysis import verdicts
+from server.recording import read_mcap
+from server.runner import LoopRunner
+
+
+@pytest.fixture()
+def runner() -> Iterator[LoopRunner]:
+    r = LoopRunner(SimBike(mass_kg=10.0), AssistConfig(), LimiterConfig(), backend_name="sim")
+    r.start()
+    try:
+        yield r
+    finally:
+        r.stop()
+
+
+def _wait_ticks(runner: LoopRunner, n: int) -> None:
+    target = runner.telemetry.count + n
+    deadline = time.monotonic() + 20
+    while runner.telemetry.count < target:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+
+
+def test_recorder_overflow_is_counted_and_reported(runner: LoopRunner, tmp_path: Path) -> None:
+    # a tiny hand-over queue and a writer that sleeps 0.3 s: the free-running loop must overflow it
+    manager = ExperimentManager(runner, tmp_path, recorder_options={"queue_rows": 50, "poll_s": 0.3, "max_batch": 10})
+    run = manager.start([named_condition("1", duration_s=3.0)], kind="condition", realtime=False)
+    body = manager.wait(run.run_id, 60)
+    assert body is not None and body["status"] == "done", body
+    rec = body["summary"]["recording"]
+    assert rec["overflow_count"] > 0
+    assert rec["rows_offered"] == rec["rows_written"] + rec["overflow_count"]
+    assert body["recording"]["overflow_count"] == rec["overflow_count"]  # also in the status
+    assert run.buffer is not None and run.buffer.count == rec["rows_offered"] and run.buffer.dropped == 0
+    mcap = read_mcap(tmp_path / run.run_id / "run.mcap")
+    assert mcap.rows.shape[0] == rec["rows_written"]
+    assert any(e["kind"] == "recorder_overflow" for e in mcap.events)
+
+
+def test_sink_hook_detaches_a_failing_sink_and_free_run_switches(runner: LoopRunner) -> None:
+    seen: list[tuple] = []
+
+    def bad(row: tuple) -> None:
+        raise RuntimeError("boom")
+
+    runner.attach_sink(seen.append)
+    runner.attach_sink(bad)
+    _wait_ticks(runner, 20)
+    runner.detach_sink(seen.append)
+    n = len(seen)
+    _wait_ticks(runner, 20)
+    assert len(seen) == n >= 20
+    assert runner.sink_errors == 1 and runner.status_snapshot()["sink_errors"] == 1
+    assert all(len(r) == 10 for r in seen)
+    assert runner.set_free_run(True) is True and runner.status_snapshot()["free_run"] is True
+    _wait_ticks(runner, 200)
+    assert runner.set_free_run(False) is False
+    _wait_ticks(runner, 5)  # paced again and still ticking
+
+
+def test_row_buffer_counts_drops() -> None:
+    buf = RowBuffer(3)
+    for i in range(5):
+        buf.offer((float(i), None, 0, 0, 0, 0, 0, None, None, 0))
+    assert buf.count == 3 and buf.dropped == 2 and buf.latest_t_s() == 2.0
+    assert math.isnan(buf.rows[0, 1])
+
+
+def test_conditions_definitions() -> None:
+    c1, c2, c3 = (named_condition(n) for n in ("1", "2", "3"))
+    assert (c1.mass_kg, c1.assist_mode, c2.mass_kg, c2.assist_mode, c3.mass_kg, c3.assist_mode) == (0.0, "off", 10.0, "off", 10.0, "dob")
+    assert c1.paper_range_nm == (-3.0, 4.0) and c2.paper_range_nm == (-3.0, 6.0)
+    assert named_condition("3", assist_mode="proportional", proportional_gain=1.0).config_changes() == \
+        {"assist_mode": "proportional", "proportional_gain": 1.0}
+    with pytest.raises(ValueError):
+        named_condition("2", assist_mode="dob")
+    with pytest.raises(ValueError):
+        named_condition("7")
+    frf = named_condition("frf")
+    assert frf.sim_only and frf.sim_changes()["dry_friction_scale"] == 0.0 and frf.rider_profile == "torque_chirp"
+    assert named_condition("slalom").sim_changes()["ground"] == {"speed_m_s": 1.5}
+    custom = custom_condition(mass_kg=5.0, assist_mode="dob", omega_c_hz=4.0, duration_s=3.0)
+    assert custom.settle_s == 1.5 and custom.config_changes()["omega_c_hz"] == 4.0
+    with pytest.raises(ValueError):
+        ChirpExcitation(f0_hz=2.0, f1_hz=1.0)
+
+
+def test_torque_chirp_sweeps_and_the_rider_shift() -> None:
+    exc = ChirpExcitation(amplitude_nm=0.1, f0_hz=0.5, f1_hz=4.0, period_s=8.0, ramp_s=0.0, amplitude_exponent=0.0)
+    t = np.arange(0.0, 8.0, 1e-3)
+    x = np.array([torque_chirp(v, **exc.params()) for v in t])
+    assert np.max(np.abs(x)) <= 0.1 + 1e-12 and np.max(np.abs(x)) > 0.099
+    # zero crossings get denser: the frequency rises over the sweep
+    crossings = np.nonzero(np.diff(np.sign(x)))[0]
+    first, last = np.diff(crossings[:4]).mean(), np.diff(crossings[-4:]).mean()
+    assert first > 5 * last
+    assert torque_chirp(-1.0) == 0.0
+    # t0_s shifts any profile: nothing before it, the profile from it on
+    shifted = Rider("torque_chirp", {**exc.params(), "t0_s": 100.0}, RiderImpedance())
+    assert shifted.torque(99.0, 0.0, 0.0) == 0.0
+    assert shifted.torque(100.0 + 1.234, 0.0, 0.0) == pytest.approx(torque_chirp(1.234, **exc.params()))
+    aim = Rider("sine", {"amplitude_deg": 10.0, "freq_hz": 1.0, "t0_s": 50.0}, RiderImpedance())
+    assert aim.aim_rad(10.0) == 0.0 and aim.aim_rad(50.25) == pytest.approx(math.radians(10.0))
+    bike = SimBike(mass_kg=10.0, rider_profile="torque_chirp", rider_params=exc.params())
+    assert bike.sim_config.rider_profile == "torque_chirp"
+
+
+def test_verdict_rules() -> None:
+    rows = [
+        {"name": "1", "rider_torque_range_nm": [-2.9, 3.9]},
+        {"name": "2", "rider_torque_range_nm": [-4.2, 6.2]},
+        {"name": "3", "rider_torque_range_nm": [-6.0, 5.9]},
+    ]
+    v = verdicts(rows)
+    assert [x["ok"] for x in v] == [True, False, False]
+    v = verdicts([rows[0], {"name": "3", "rider_torque_range_nm": [-2.1, 3.5]}])
+    assert v[1]["ok"] and "simulated condition 1" in v[1]["rule"]
+
+
+class _RealBikeStandIn:
+    """A backend without sim knobs (like CanBike): FakeBike's physics, no configure()/sim_config, no roll."""
+
+    def __new__(cls) -> "object":
+        from tests.server.fake_backends import FakeBike
+
+        class NoSimBike(FakeBike):
+            name = "can"
+
+            @property
+            def paced_by_simulation(self) -> bool:
+                return False
+
+            def __getattribute__(self, item: str) -> object:
+                if item in ("configure", "sim_config"):
+                    raise AttributeError(item)
+                return super().__getattribute__(item)
+
+        return NoSimBike()
+
+
+def test_without_sim_knobs_mass_is_a_label_and_frf_is_refused(tmp_path: Path) -> None:
+    from controller.conditions import named_condition as nc
+    from server.runner import ChangeRefused
+
+    bike = _RealBikeStandIn()
+    r = LoopRunner(bike, AssistConfig(), LimiterConfig(), backend_name="can", watchdog_s=1.0)  # type: ignore[arg-type]
+    r.start()
+    try:
+        assert r.sim_snapshot() is None
+        manager = ExperimentManager(r, tmp_path)
+        with pytest.raises(ChangeRefused) as refused:
+            manager.start([nc("frf")], kind="condition")
+        assert refused.value.status_code == 422
+        manager.check([nc("frf_assist")], force=False)  # the assist-path FRF needs no sim knobs
+        run = manager.start([nc("3", duration_s=1.0)], kind="condition", realtime=False)
+        body = manager.wait(run.run_id, 30)
+        assert body is not None and body["status"] == "done", body
+        assert body["realtime"] is True  # a hardware backend cannot free-run
+        cond = body["summary"]["conditions"][0]
+        assert body["summary"]["mass_is_label"] is True and cond["mass_applied"] is False
+        assert cond["mass_kg"] == 10.0  # the stated label
+        assert cond["tracking_error_deg"] is None  # a person's aim is unknown
+        assert cond["roll_rms_deg"] is None  # no IMU: null, never a made-up number
+        assert r.config_snapshot()["assist_mode"] == "dob"
+    finally:
+        r.stop()
+
+
+def test_assist_path_frf_matches_the_model(runner: LoopRunner, tmp_path: Path) -> None:
+    """The chirp added to T_M by runner.set_excitation (hands off the bar, friction and scrub off):
+    measured θ_H/d within 1.5 dB and 15° of the model's θ_H/d at every point of 0.3…4 Hz with
+    coherence > 0.9; the excitation is removed afterwards."""
+    import json
+
+    manager = ExperimentManager(runner, tmp_path)
+    run = manager.start([named_condition("frf_assist")], kind="condition", realtime=False)
+    body = manager.wait(run.run_id, 120)
+    assert body is not None and body["status"] == "done", body
+    assert runner._excitation is None
+    d = json.loads((tmp_path / run.run_id / "frequency_response.json").read_text())
+    assert d["injection"] == "assist"
+    f = np.array(d["f_hz"])
+    coh = np.array(d["measured"]["coherence"], dtype=float)
+    band = (f >= 0.3) & (f <= 4.0) & (coh > 0.9)
+    assert band.sum() >= 20
+    dm = np.array(d["measured"]["mag_db"], dtype=float)[band] - np.array(d["model"]["mag_db"], dtype=float)[band]
+    dp = np.array(d["measured"]["phase_deg"], dtype=float)[band] - np.array(d["model"]["phase_deg"], dtype=float)[band]
+    assert np.max(np.abs(dm)) < 1.5 and np.max(np.abs(dp)) < 15.0
