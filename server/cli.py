@@ -24,6 +24,9 @@ def _add_serve(sub: Any) -> None:
     p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, virtual, pcan")
     p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0")
     p.add_argument("--can-bitrate", type=int, default=None, help="CAN bitrate, bit/s")
+    p.add_argument("--backend-option", action="append", default=[], metavar="KEY=VALUE", dest="backend_option",
+                   help="extra backend option, repeatable; values parse as JSON when they can "
+                        "(e.g. --backend-option host=127.0.0.1 --backend-option port=29536 for socketcand)")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; off loopback a token is mandatory)")
     p.add_argument("--port", type=int, default=None, help="REST port (default 8000)")
     p.add_argument("--viser-port", type=int, default=None, help="live-view port (default 8080; 0 = no view)")
@@ -35,6 +38,22 @@ def _add_serve(sub: Any) -> None:
                    help="require a client heartbeat (POST /api/heartbeat) at least this often, s")
     p.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority 1-99 for the loop thread (needs CAP_SYS_NICE)")
     p.add_argument("--log-level", default="info", help="uvicorn log level")
+
+
+def parse_backend_options(items: list[str]) -> dict[str, Any]:
+    """["host=127.0.0.1", "port=29536"] → {"host": "127.0.0.1", "port": 29536} (JSON values when valid)."""
+    import json
+
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise SystemExit(f"powersteer: --backend-option needs KEY=VALUE, got {item!r}")
+        try:
+            options[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            options[key.strip()] = raw
+    return options
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -65,6 +84,8 @@ def serve(args: argparse.Namespace) -> int:
     }
     if overrides.get("viser_port") == 0:
         overrides["viser_port"] = None
+    if args.backend_option:
+        overrides["backend_options"] = parse_backend_options(args.backend_option)
     settings = Settings(**overrides)
     app = create_app(settings)
     settings = app.state.settings

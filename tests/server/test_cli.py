@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from server.cli import build_parser
 
@@ -76,3 +77,15 @@ def test_reproduce_and_emulator_delegation() -> None:
         assert r.returncode == 0, r.stderr
     else:
         assert r.returncode == 2 and "not available" in r.stderr
+
+
+def test_backend_options_parse_json_values_and_reject_bad_items() -> None:
+    from server.cli import parse_backend_options
+
+    assert parse_backend_options(["host=127.0.0.1", "port=29536", "imu=false"]) == {
+        "host": "127.0.0.1",
+        "port": 29536,
+        "imu": False,
+    }
+    with pytest.raises(SystemExit):
+        parse_backend_options(["no-equals-sign"])
