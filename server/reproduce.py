@@ -87,30 +87,16 @@ def run(args: argparse.Namespace) -> int:
         writer = csv.writer(fh)
         writer.writerow(list(columns))
         writer.writerows(np.column_stack(list(columns.values())).tolist())
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(run_.t_s, np.degrees(run_.theta_ideal_rad), label="no toddler (G_R)")
-    ax.plot(run_.t_s, np.degrees(run_.theta_loaded_rad), label="with toddler, no assist (G_H)")
-    ax.plot(run_.t_s, np.degrees(run_.theta_assisted_rad), label="with toddler, DOB assist")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("θ_H [deg]")
-    ax.set_title("Fig 14: steering angle")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "fig14_angle.png", dpi=120)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(run_.t_s, run_.motor_torque_nm, label="assist motor torque T_M")
-    ax.plot(run_.t_s, run_.rider_torque_nm, ":", label="rider torque T_H")
-    ax.plot(run_.t_s, run_.rider_torque_est_nm, "--", label="estimated T̂_H")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("torque [N·m]")
-    ax.set_title("Fig 15: torques")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "fig15_torque.png", dpi=120)
-    plt.close(fig)
+    _time_plot(out / "fig14_angle.png", "Fig 14: steering angle", "θ_H [deg]", run_.t_s, [
+        (np.degrees(run_.theta_ideal_rad), "-", "no toddler (G_R)"),
+        (np.degrees(run_.theta_loaded_rad), "-", "with toddler, no assist (G_H)"),
+        (np.degrees(run_.theta_assisted_rad), "-", "with toddler, DOB assist"),
+    ])
+    _time_plot(out / "fig15_torque.png", "Fig 15: torques", "torque [N·m]", run_.t_s, [
+        (run_.motor_torque_nm, "-", "assist motor torque T_M"),
+        (run_.rider_torque_nm, ":", "rider torque T_H"),
+        (run_.rider_torque_est_nm, "--", "estimated T̂_H"),
+    ])
 
     sweep_rows = []
     for spring in ("A", "B"):
@@ -159,6 +145,23 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps(summary, indent=2, default=_json_default))
     print(f"wrote {sorted(p.name for p in out.iterdir())} to {out}")
     return 0
+
+
+def _time_plot(path: Path, title: str, ylabel: str, t_s: np.ndarray, series: list[tuple[np.ndarray, str, str]]) -> None:
+    """One time-series figure (x: time in s) saved as PNG; series are (values, line style, label)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for values, style, label in series:
+        ax.plot(t_s, values, style, label=label)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def _json_default(value: object) -> object:
