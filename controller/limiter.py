@@ -74,6 +74,7 @@ class TorqueLimiter:
     def __init__(self, config: LimiterConfig) -> None:
         self._config = config
         self._last_nm = 0.0
+        self._ramp_rate: float | None = None  # latched when the safe-state ramp starts
 
     @property
     def config(self) -> LimiterConfig:
@@ -91,6 +92,7 @@ class TorqueLimiter:
     def reset(self) -> None:
         """Forget the last torque (the drive is known to be at 0 N·m)."""
         self._last_nm = 0.0
+        self._ramp_rate = None
 
     def step(self, command_nm: float, dt_s: float, safe: bool = False) -> LimiterOutput:
         """Limit one command.
@@ -106,10 +108,15 @@ class TorqueLimiter:
         last = _clamp(self._last_nm, cfg.max_abs_nm)
         nonfinite = not math.isfinite(command_nm)
         if safe or nonfinite:
-            step = cfg.safe_ramp_rate_nm_per_s * dt_s
+            # The rate is fixed when the ramp starts (fast enough to reach 0 within safe_ramp_s
+            # from where the torque is), so new limits mid-ramp can only speed it up.
+            if self._ramp_rate is None:
+                self._ramp_rate = max(cfg.safe_ramp_rate_nm_per_s, abs(last) / cfg.safe_ramp_s)
+            step = max(self._ramp_rate, cfg.safe_ramp_rate_nm_per_s) * dt_s
             applied = 0.0 if abs(last) <= step + 1e-9 else last - math.copysign(step, last)
             saturated = False
         else:
+            self._ramp_rate = None
             step = cfg.max_slew_nm_per_s * dt_s
             target = _clamp(command_nm, cfg.max_abs_nm)
             applied = last + _clamp(target - last, step)

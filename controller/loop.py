@@ -159,6 +159,10 @@ class TickInputs:
         gap_s: measured time since the previous tick started, s (None on the first tick or when free-running).
         heartbeat_age_s: time since the last client heartbeat, s (None when not required).
         error: text of an exception raised by read(), or None.
+        extra_torque_nm: a known torque added to the law's command before the limiter, N·m (the
+            assist-path excitation of a frequency-response experiment). The limiter bounds the
+            sum; the controller is committed without it, so for the law it is a disturbance at
+            the motor. Ignored in the safe state.
     """
 
     wall_t: float
@@ -166,6 +170,7 @@ class TickInputs:
     gap_s: float | None = None
     heartbeat_age_s: float | None = None
     error: str | None = None
+    extra_torque_nm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -238,6 +243,9 @@ class LoopCore:
         self._pending_reset = who
 
     def _enter(self, cause: SafeCause, detail: str, t: float, sample_t_s: float | None) -> None:
+        # A reset requested before this cause must not clear it: only a reset issued after
+        # the safe state was entered may leave it (an e-stop racing a reset must win).
+        self._pending_reset = None
         event = self.safety.enter(cause, detail, t, sample_t_s)
         if event is not None:
             self.events.append(event)
@@ -259,6 +267,9 @@ class LoopCore:
         elif not sample.usable:
             cause = cause_from_health(sample.health) or SafeCause.IMPLAUSIBLE
             self._enter(cause, sample.detail or f"sample health {sample.health!r}", t, st)
+        elif not math.isfinite(sample.theta_h_rad):
+            # A backend that failed to flag it: a NaN angle is implausible whatever the health says.
+            self._enter(SafeCause.IMPLAUSIBLE, f"handlebar angle {sample.theta_h_rad!r}", t, st)
         if inputs.error is not None and sample is not None:
             self._enter(SafeCause.BACKEND_ERROR, inputs.error, t, st)
         if (
@@ -286,11 +297,16 @@ class LoopCore:
             if not (math.isfinite(command) and math.isfinite(estimate)):
                 self._enter(SafeCause.NONFINITE, f"law output {command!r}, estimate {estimate!r}", t, st)
 
-        limited = self.limiter.step(command if computed else 0.0, inputs.dt_s, safe=self.safety.latched)
+        extra = inputs.extra_torque_nm if (computed and not self.safety.latched) else 0.0
+        total = command + extra
+        if computed and not math.isfinite(total):
+            self._enter(SafeCause.NONFINITE, f"law output {command!r} plus excitation {extra!r}", t, st)
+        limited = self.limiter.step(total if computed else 0.0, inputs.dt_s, safe=self.safety.latched)
         if limited.saturated:
             self.saturated_ticks += 1
         if computed:
-            self.controller.commit(limited.applied_nm)
+            committed = limited.applied_nm - extra
+            self.controller.commit(committed if math.isfinite(committed) else limited.applied_nm)
             if not self.controller.state_is_finite():
                 self._enter(SafeCause.NONFINITE, "controller state not finite; controller reset", t, st)
                 self.controller.reset()

@@ -215,9 +215,23 @@ class CanBike(BikeIO):
             self._counters.bad_counter += 1
             return
         self._latest[name] = frame.signals
-        self._received_at[name] = self._clock()
+        self._received_at[name] = self._arrival_time(msg)
         if name == ENCODERS:
             self._cycle_seen = True
+
+    def _arrival_time(self, msg: can.Message) -> float:
+        """When the frame arrived, on this backend's clock.
+
+        python-can stamps frames on arrival (wall time); how long ago that was is what makes a
+        value stale, not when a late loop got round to draining it. With an injected clock (tests)
+        or an implausible stamp, the drain time is used.
+        """
+        now = self._clock()
+        if self._clock is time.monotonic and msg.timestamp:
+            waited = time.time() - msg.timestamp
+            if 0.0 <= waited < 10.0:
+                return now - waited
+        return now
 
     def _bus_error(self, detail: str) -> None:
         self._counters.bus_errors += 1

@@ -398,6 +398,8 @@ class LoopRunner:
                 item, fut = self._queue.get_nowait()
             except queue.Empty:
                 return
+            if not fut.set_running_or_notify_cancel():
+                continue  # the requester timed out and was told "not applied": never apply it late
             try:
                 fut.set_result(self._apply_item(item))
             except Exception as exc:  # noqa: BLE001 - handed back to the caller
@@ -464,9 +466,9 @@ class LoopRunner:
             start = perf()
             self._drain()
             if self._stop.is_set():
+                core.estop("server shutdown")  # every tick: a reset arriving meanwhile cannot undo it
                 if stopping_since is None:
                     stopping_since = start
-                    core.estop("server shutdown")
                 elif core.limiter.last_applied_nm == 0.0 or start - stopping_since > core.limits.safe_ramp_s + 0.05:
                     break
             error: str | None = None
@@ -476,12 +478,23 @@ class LoopRunner:
                 sample, error = None, f"read() raised {exc!r}"
             hb_age = (time.monotonic() - self._last_heartbeat) if hb_timeout is not None else None
             gap = (start - prev_start) if (prev_start is not None and not free) else None
+            extra = 0.0
+            excitation = self._excitation
+            if excitation is not None and sample is not None:
+                # experimental FRF on the assist path: a known torque added to the law's command
+                # before the limiter (which bounds the sum, slew included); the law is committed
+                # without it, so it enters the plant like a disturbance at the motor
+                try:
+                    extra = float(excitation(sample.t_s))
+                except Exception:  # noqa: BLE001 - a broken excitation is dropped, the loop goes on
+                    self._excitation = None
             inputs = TickInputs(
                 wall_t=time.time(),
                 dt_s=period if paced else period * held,
                 gap_s=gap,
                 heartbeat_age_s=hb_age,
                 error=error,
+                extra_torque_nm=extra,
             )
             try:
                 result = core.tick(sample, inputs)
@@ -492,17 +505,6 @@ class LoopRunner:
                 applied = core.limiter.step(0.0, inputs.dt_s, safe=True).applied_nm
                 row = (None, None, None, None, None, None, applied, None, None, 1.0)
                 self._loop_error = repr(exc)
-            excitation = self._excitation
-            if excitation is not None and sample is not None and not core.safety.latched:
-                # experimental FRF on the assist path: a known torque added after the limiter (the
-                # law does not know it: it enters the plant like a disturbance at the motor), the
-                # total still clipped to the limiter's magnitude; never in the safe state
-                limit = core.limits.max_abs_nm
-                try:
-                    applied = min(max(applied + float(excitation(sample.t_s)), -limit), limit)
-                except Exception:  # noqa: BLE001 - a broken excitation is dropped, the loop goes on
-                    self._excitation = None
-                row = (*row[:6], applied, *row[7:])  # record the torque actually commanded
             try:
                 backend.write(applied)
             except Exception as exc:  # noqa: BLE001
@@ -647,7 +649,13 @@ class LoopRunner:
 
     # --- requests (callers' threads) --------------------------------------------------
 
-    def _submit(self, item: object, timeout_s: float = CHANGE_TIMEOUT_S) -> Any:
+    def _submit(self, item: object, timeout_s: float = CHANGE_TIMEOUT_S, cancel_on_timeout: bool = True) -> Any:
+        """Hand a change to the loop and wait for it to be applied at a tick boundary.
+
+        On timeout a change that the loop has not started is withdrawn (so the 503 answer is
+        true: nothing changed, and the published config stays right); one it is applying is
+        waited for. An e-stop (`cancel_on_timeout=False`) is never withdrawn: late is better.
+        """
         if not self.running:
             return self._apply_item(item)
         fut: Future[Any] = Future()
@@ -655,7 +663,11 @@ class LoopRunner:
         try:
             return fut.result(timeout_s)
         except TimeoutError:
-            raise ChangeRefused(503, "the loop thread did not apply the change in time") from None
+            if cancel_on_timeout and fut.cancel():
+                raise ChangeRefused(503, "the loop thread did not apply the change in time; nothing was changed") from None
+            if not cancel_on_timeout:
+                raise ChangeRefused(503, "the loop thread has not applied the e-stop yet; it stays queued") from None
+        return fut.result()  # it was being applied when the wait ran out
 
     def request_config_change(self, changes: dict[str, Any], force: bool = False) -> dict[str, Any]:
         """Validate, check stability (unless unchanged), apply at a tick boundary; the new config dict.
@@ -731,7 +743,7 @@ class LoopRunner:
 
     def estop(self, cause: str = "emergency stop") -> dict[str, Any]:
         """Enter the safe state (torque ramps to 0 within safe_ramp_s); the safety snapshot."""
-        self._submit(_Estop(cause or "emergency stop"))
+        self._submit(_Estop(cause or "emergency stop"), cancel_on_timeout=False)
         self._safety_snap = self._make_safety_snapshot() if not self.running else self._safety_snap
         self._wait_ticks(2)
         return self.safety_snapshot()

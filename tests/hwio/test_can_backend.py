@@ -241,3 +241,34 @@ def test_a_diverged_simulation_is_seen_as_encoder_fault_and_stale_never_a_crash(
     samples = _ticks(bike, 20)
     assert samples[-1].health & Health.STALE and samples[-1].health & Health.HW_FAULT
     assert "Encoder" in samples[-1].detail
+
+
+def test_a_frame_drained_late_is_as_old_as_its_arrival() -> None:
+    """The loop stalls 40 ms (under the watchdog) after the sensors' last frames: the sample must be
+    stale, because the frames arrived 40 ms ago, even though read() only drains them now."""
+    import time as _time
+
+    from hwio.frames import DRIVE_STATUS, ENCODERS, IMU, RIDER_TORQUE, FrameCodec
+
+    codec = FrameCodec()
+    tx = can.Bus(interface="virtual", channel="late-drain")
+    bike = CanBike(interface="virtual", channel="late-drain", rx_wait_s=0.0)
+    try:
+        def cycle(counter: int) -> None:
+            tx.send(codec.encode(ENCODERS, {"HandlebarCounts": 100, "MotorCounts": 100}, counter=counter))
+            tx.send(codec.encode(RIDER_TORQUE, {"RiderTorque": 1.0}, counter=counter))
+            tx.send(codec.encode(IMU, {}, counter=counter))
+            tx.send(codec.encode(DRIVE_STATUS, {}, counter=counter))
+
+        for counter in range(3):
+            cycle(counter)
+            fresh = bike.read()
+        assert fresh.usable
+        cycle(3)  # the last frames; then the sensors go silent
+        _time.sleep(0.040)
+        late = bike.read()
+        assert not late.usable and late.health & Health.STALE
+        assert late.age_s >= 0.035
+    finally:
+        bike.close()
+        tx.shutdown()

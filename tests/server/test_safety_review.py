@@ -1,0 +1,149 @@
+"""Regression tests for the safety review: e-stop racing a reset, the assist-path excitation
+under the limiter, limits changed during the safe-state ramp, a NaN angle that a backend failed
+to flag, a change that timed out never applied late, a reset during shutdown."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from controller.assist import AssistConfig
+from controller.limiter import LimiterConfig, TorqueLimiter
+from controller.loop import LoopCore, SafeCause, TickInputs
+from hwio.base import Health, SensorSample
+from server.runner import ChangeRefused, LoopRunner
+from tests.server.fake_backends import FakeBike
+
+DT = 1e-3
+
+
+def _sample(k: int, theta: float = 0.05, health: Health = Health.OK) -> SensorSample:
+    return SensorSample(t_s=k * DT, theta_h_rad=theta, theta_m_rad=theta, rider_torque_nm=0.5, health=health)
+
+
+def _core(limits: LimiterConfig | None = None) -> LoopCore:
+    return LoopCore(AssistConfig(mode="proportional", proportional_gain=6.0), limits or LimiterConfig(max_abs_nm=5.0))
+
+
+def test_estop_after_a_pending_reset_is_not_cleared_by_it() -> None:
+    core = _core()
+    for k in range(50):
+        core.tick(_sample(k), TickInputs(wall_t=0.0, dt_s=DT))
+    core.request_reset("client A")  # e.g. an operator clearing an old fault…
+    core.estop("client B")           # …while another stops the bike within the same tick
+    for k in range(50, 120):
+        result = core.tick(_sample(k), TickInputs(wall_t=0.0, dt_s=DT))
+    assert core.safety.latched and core.safety.cause is SafeCause.ESTOP
+    assert result.applied_nm == 0.0
+    core.request_reset("client A, after the stop")  # a reset issued after it does leave it
+    core.tick(_sample(200), TickInputs(wall_t=0.0, dt_s=DT))
+    assert not core.safety.latched
+
+
+def test_excitation_goes_through_the_limiter_and_the_ramp_starts_from_what_was_written() -> None:
+    limits = LimiterConfig(max_abs_nm=5.0, max_slew_nm_per_s=200.0, safe_ramp_s=0.05)
+    core = LoopCore(AssistConfig(mode="off"), limits)
+    written = []
+    for k in range(400):
+        extra = 5.0 * math.sin(2 * math.pi * 80.0 * k * DT)  # far faster than the slew limit allows
+        if k == 300:
+            core.estop("test")
+        written.append(core.tick(_sample(k), TickInputs(wall_t=0.0, dt_s=DT, extra_torque_nm=extra)).applied_nm)
+    steps = [abs(b - a) for a, b in zip(written, written[1:])]
+    assert max(steps[:299]) <= 200.0 * DT + 1e-9  # slew limit holds with the excitation on
+    after = written[300:]
+    assert all(abs(b) <= abs(a) + 1e-12 for a, b in zip([written[299]] + after, after))  # monotone to 0
+    assert all(v * written[299] >= 0.0 for v in after)  # no sign flip on entering the safe state
+    assert after[int(0.05 / DT)] == 0.0
+
+
+def test_nonfinite_excitation_enters_the_safe_state() -> None:
+    core = LoopCore(AssistConfig(mode="off"), LimiterConfig())
+    core.tick(_sample(0), TickInputs(wall_t=0.0, dt_s=DT, extra_torque_nm=math.nan))
+    assert core.safety.latched and core.safety.cause is SafeCause.NONFINITE
+
+
+@pytest.mark.parametrize("new_max_abs, new_slew", [(2.0, 200.0), (11.9, 1.0)])
+def test_lowering_limits_mid_ramp_never_stretches_it(new_max_abs: float, new_slew: float) -> None:
+    limiter = TorqueLimiter(LimiterConfig(max_abs_nm=20.0, max_slew_nm_per_s=1e5, safe_ramp_s=0.05))
+    limiter.step(20.0, DT)  # at the limit
+    ticks = 0
+    out = limiter.step(0.0, DT, safe=True)
+    limiter.reconfigure(LimiterConfig(max_abs_nm=new_max_abs, max_slew_nm_per_s=new_slew, safe_ramp_s=0.05))
+    while out.applied_nm != 0.0:
+        out = limiter.step(0.0, DT, safe=True)
+        ticks += 1
+        assert ticks < 1000
+    assert (ticks + 1) * DT <= 0.05 + 1e-9
+
+
+def test_nan_angle_with_ok_health_is_implausible() -> None:
+    core = _core()
+    core.tick(_sample(0), TickInputs(wall_t=0.0, dt_s=DT))
+    core.tick(_sample(1, theta=math.nan), TickInputs(wall_t=0.0, dt_s=DT))
+    assert core.safety.latched and core.safety.cause is SafeCause.IMPLAUSIBLE
+
+
+class _StallableBike(FakeBike):
+    """FakeBike whose read() blocks while `stall` is set (a hung adapter)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stall = threading.Event()
+        self.released = threading.Event()
+
+    def read(self) -> SensorSample:
+        while self.stall.is_set():
+            time.sleep(0.001)
+        return super().read()
+
+
+def test_a_change_that_timed_out_is_never_applied_late() -> None:
+    from server.runner import _ConfigChange
+
+    bike = _StallableBike()
+    runner = LoopRunner(bike, AssistConfig(), LimiterConfig(max_abs_nm=5.0), backend_name="fake", free_run=False)
+    runner.start()
+    try:
+        time.sleep(0.1)
+        bike.stall.set()
+        time.sleep(0.05)
+        with pytest.raises(ChangeRefused) as refused:
+            runner._submit(_ConfigChange(AssistConfig(), LimiterConfig(max_abs_nm=2.0)), timeout_s=0.1)
+        assert refused.value.status_code == 503
+        bike.stall.clear()
+        time.sleep(0.2)
+        assert runner._core.limits.max_abs_nm == 5.0  # withdrawn, not applied once the loop woke up
+    finally:
+        bike.stall.clear()
+        runner.stop()
+
+
+def test_reset_during_shutdown_does_not_hold_the_torque() -> None:
+    bike = FakeBike()
+    runner = LoopRunner(
+        bike, AssistConfig(mode="proportional", proportional_gain=4.0), LimiterConfig(max_abs_nm=5.0),
+        backend_name="fake", free_run=False,
+    )
+    runner.start()
+    time.sleep(0.3)
+    start_index = len(bike.writes)
+    stopper = threading.Thread(target=runner.stop)
+    stopper.start()
+    time.sleep(0.005)
+    runner._core.request_reset("a late client")  # arrives while the shutdown ramp runs
+    stopper.join(5.0)
+    assert not stopper.is_alive()
+    kinds = [e.kind for e in runner.events.recent(20)]
+    shutdown = max(i for i, k in enumerate(kinds) if k == "safe_state_entered")
+    assert "safe_state_reset" not in kinds[shutdown:]  # the late reset did not undo the shutdown stop
+    ramp = [abs(v) for v in bike.writes[start_index:]]
+    assert ramp[-1] == 0.0
+    peak = ramp.index(max(ramp))
+    # from its peak the torque only falls, and within the safe ramp (+ a few ticks of slack)
+    assert all(b <= a + 1e-12 for a, b in zip(ramp[peak:], ramp[peak + 1 :]))
+    assert len(ramp) - peak <= int(0.05 / DT) + 10
