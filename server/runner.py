@@ -40,8 +40,8 @@ CONTRACT (used by server/routers and by web/view.py):
                                       append (row = the same tuple, FIELDS order, None where absent); it must
                                       never block (Recorder.offer, CaptureBuffer.push). A sink that raises is
                                       detached and counted in status "sink_errors".
-    runner.set_excitation(fn | None)  fn(t_s) N·m added to the applied motor torque after the limiter (clipped
-                                      to its magnitude, not in the safe state): the assist-path FRF
+    runner.set_excitation(fn | None)  fn(t_s) N·m added to the law's command before the limiter (which
+                                      bounds the sum; nothing in the safe state): the assist-path FRF
     runner.set_free_run(free: bool) -> bool   switch free-running on/off (sim-paced backends only); returns
                                       the state in force
     runner.subscribe(callback) -> unsubscribe
@@ -788,8 +788,8 @@ class LoopRunner:
             self._sinks = tuple(s for s in self._sinks if s != sink)
 
     def set_excitation(self, excitation: Callable[[float], float] | None) -> None:
-        """Add `excitation(t_s)` (N·m, backend time t_s) to the applied motor torque from the next
-        tick on, after the limiter, clipped to its magnitude limit, not in the safe state; None = off.
+        """Add `excitation(t_s)` (N·m, backend time t_s) to the law's command from the next tick on,
+        before the limiter (magnitude and slew bound the sum), not in the safe state; None = off.
         For the assist-path frequency response; the telemetry's assist_torque_nm includes it."""
         self._excitation = excitation
 
