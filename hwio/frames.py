@@ -97,10 +97,13 @@ class AliveCounterCheck:
 
     Accepts a counter that advanced by 1…`max_delta` (mod 16) since the last accepted one
     (max_delta 2 tolerates one lost frame). A repeated counter (a frozen sender) or a jump
-    is rejected. After a rejection, a frame whose counter follows the *rejected* one by
-    exactly 1 is accepted and resynchronises — so a restarted sender costs one frame and
-    a single corrupted counter costs one frame.
+    is rejected. The check resynchronises only after `RESYNC_RUN` consecutive rejected frames
+    that count up by exactly 1 among themselves, and accepts the frame that completes the run:
+    a restarted sender costs two frames, while a sender stuck replaying two frames
+    (n, n+1, n, n+1, …) never gets one through.
     """
+
+    RESYNC_RUN = 3
 
     def __init__(self, max_delta: int = 2) -> None:
         if not 1 <= max_delta < COUNTER_MODULO:
@@ -108,6 +111,7 @@ class AliveCounterCheck:
         self.max_delta = max_delta
         self._last_accepted: int | None = None
         self._last_rejected: int | None = None
+        self._run = 0  # consecutive rejected frames counting up by 1, ending at _last_rejected
 
     def check(self, counter: int) -> bool:
         """True when the frame may be used; updates the state either way."""
@@ -116,16 +120,19 @@ class AliveCounterCheck:
         else:
             delta = (counter - self._last_accepted) % COUNTER_MODULO
             ok = 1 <= delta <= self.max_delta
-            if not ok and self._last_rejected is not None:
-                ok = (counter - self._last_rejected) % COUNTER_MODULO == 1
+            if not ok:
+                follows = self._last_rejected is not None and (counter - self._last_rejected) % COUNTER_MODULO == 1
+                self._run = self._run + 1 if follows else 1
+                ok = self._run >= self.RESYNC_RUN
         if ok:
-            self._last_accepted, self._last_rejected = counter, None
+            self._last_accepted, self._last_rejected, self._run = counter, None, 0
         else:
             self._last_rejected = counter
         return ok
 
     def reset(self) -> None:
         self._last_accepted = self._last_rejected = None
+        self._run = 0
 
 
 @dataclass(frozen=True)

@@ -104,7 +104,9 @@ def test_bad_checksum_frames_are_counted_and_never_used(rig: tuple[Lockstep, Bik
     # no new encoder value was taken: the angles are the last good ones, getting older
     assert all(s.theta_m_rad == good.theta_m_rad for s in during)
     assert during[-1].age_s > during[0].age_s
-    after = _ticks(bike, 2, torque=1.0)
+    # three lost frames exceed the counter's tolerance: the check resynchronises after a run of
+    # three in-sequence frames (AliveCounterCheck.RESYNC_RUN), so allow a few ticks
+    after = _ticks(bike, 4, torque=1.0)
     assert after[-1].theta_m_rad != good.theta_m_rad and after[-1].health == Health.OK
 
 

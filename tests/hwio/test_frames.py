@@ -70,9 +70,15 @@ def test_alive_counter_rejects_repeats_and_jumps_and_resynchronises() -> None:
     assert check.check(7) is True
     assert check.check(12) is False  # jump
     assert check.check(8) is True  # the stream goes on from the last good one
-    # a restarted sender: one frame lost, then resync
-    assert [check.check(c) for c in (0, 1, 2)] == [False, True, True]
-    assert [check.check(c) for c in (15, 0)] == [False, True]  # wraps mod 16
+    # a restarted sender: two frames lost, then resync
+    assert [check.check(c) for c in (0, 1, 2, 3)] == [False, False, True, True]
+    assert [check.check(c) for c in (15, 0, 1)] == [False, False, True]  # wraps mod 16
+
+
+def test_a_sender_replaying_two_frames_never_gets_through() -> None:
+    check = AliveCounterCheck(max_delta=2)
+    assert [check.check(c) for c in (4, 5, 6)] == [True, True, True]
+    assert not any(check.check(c) for c in (5, 6) * 50)
 
 
 def test_bus_load_of_the_frame_set() -> None:
