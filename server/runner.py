@@ -107,8 +107,17 @@ CONFIG_FIELDS: tuple[str, ...] = (
     "torque_slew_nm_per_s",
     "safe_ramp_s",
     "sample_hz",
+    "target_inertia_kgm2",
+    "target_damping_nms_per_rad",
 )
 """Keys accepted by request_config_change (sample_hz only if unchanged: it is fixed while running)."""
+
+
+TARGET_RANGES: dict[str, tuple[float, float]] = {
+    "target_inertia_kgm2": (0.005, 2.0),
+    "target_damping_nms_per_rad": (0.0, 5.0),
+}
+"""Accepted ranges of the target handlebar (kg·m², N·m·s/rad)."""
 
 
 def pole_detail(report: PoleReport, sample_hz: float | None) -> dict[str, Any]:
@@ -178,6 +187,15 @@ def build_config(base: AssistConfig, limits: LimiterConfig, changes: dict[str, A
                 raise ValueError(f"sample_hz is fixed while the loop runs ({base.sample_hz} Hz); restart the server to change it")
         elif key in ("omega_c_hz", "proportional_gain"):
             cfg_kw[key] = _require_number(key, value)
+        elif key in ("target_inertia_kgm2", "target_damping_nms_per_rad"):
+            # The handlebar the rider should feel (G_R): Table I's empty handlebar by default; a
+            # heavier, more damped target is a milder assist (see README, "assist level").
+            v = _require_number(key, value)
+            lo, hi = TARGET_RANGES[key]
+            if not lo <= v <= hi:
+                raise ValueError(f"{key} must be within {lo}…{hi}, got {value!r}")
+            field_name = "inertia_kgm2" if key == "target_inertia_kgm2" else "viscous_nms_per_rad"
+            cfg = replace(cfg, plant=replace(cfg.plant, ideal=replace(cfg.plant.ideal, **{field_name: v})))
         elif key == "torque_limit_nm":
             lim_kw["max_abs_nm"] = _require_number(key, value)
         elif key == "torque_slew_nm_per_s":
@@ -203,6 +221,8 @@ def config_dict(cfg: AssistConfig, limits: LimiterConfig, stable: bool | None, f
         "q_variant": cfg.q_variant.value,
         "discretization": cfg.discretization,
         "spring_stiffness_nm_per_rad": cfg.plant.spring_stiffness_nm_per_rad,
+        "target_inertia_kgm2": cfg.plant.ideal.inertia_kgm2,
+        "target_damping_nms_per_rad": cfg.plant.ideal.viscous_nms_per_rad,
         "stable": stable,
         "forced_unstable": forced,
     }

@@ -36,6 +36,8 @@ class ConfigOut(BaseModel):
     q_variant: QVariantName = Field(description="Q(s) damping pair: Butterworth or the paper's printed value.")
     discretization: str = Field(description="Discretisation of the angle-fed blocks.")
     spring_stiffness_nm_per_rad: float = Field(description="k of the model, N·m/rad.")
+    target_inertia_kgm2: float = Field(description="Inertia of the handlebar the rider should feel (G_R), kg·m²; Table I's J_R by default.")
+    target_damping_nms_per_rad: float = Field(description="Damping of that handlebar, N·m·s/rad; Table I's C_R by default.")
     stable: bool | None = Field(description="Discrete closed loop stable (linear model).")
     forced_unstable: bool = Field(description="An unstable configuration was applied with force.")
 
@@ -52,6 +54,10 @@ class ConfigPatch(_Strict):
     torque_slew_nm_per_s: float = Field(None, gt=0.0, le=1e5, allow_inf_nan=False, description="N·m/s.")
     safe_ramp_s: float = Field(None, gt=0.0, le=SAFE_RAMP_MAX_S, allow_inf_nan=False, description="s.")
     sample_hz: float = Field(None, allow_inf_nan=False, description="Must equal the running rate (fixed while running).")
+    target_inertia_kgm2: float = Field(None, ge=0.005, le=2.0, allow_inf_nan=False,
+                                       description="Felt handlebar inertia J of G_R = 1/(J s² + C s), kg·m² (the assist level: J_R = 0.022 is the paper's full assist).")
+    target_damping_nms_per_rad: float = Field(None, ge=0.0, le=5.0, allow_inf_nan=False,
+                                              description="Felt handlebar damping C of G_R, N·m·s/rad.")
     force: bool = Field(False, description="Apply even if the discrete closed loop would be unstable (recorded as an event).")
 
     def changes(self) -> dict[str, Any]:

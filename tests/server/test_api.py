@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller.params import TABLE_I_IDEAL
 from tests.server.conftest import LiveServer
 
 CONFIG_KEYS = {
@@ -36,7 +37,9 @@ def _restore(sim_server: LiveServer) -> Any:
     yield
     c = sim_server.client
     c.patch("/api/config", json={"omega_c_hz": 8.0, "spring": "B", "assist_mode": "dob", "proportional_gain": 1.0,
-                                 "torque_limit_nm": 5.0, "torque_slew_nm_per_s": 200.0, "force": True})
+                                 "torque_limit_nm": 5.0, "torque_slew_nm_per_s": 200.0, "force": True,
+                                 "target_inertia_kgm2": TABLE_I_IDEAL.inertia_kgm2,
+                                 "target_damping_nms_per_rad": TABLE_I_IDEAL.viscous_nms_per_rad})
     c.post("/api/reset")
 
 
@@ -326,3 +329,27 @@ def test_loop_keeps_its_rate_while_requests_are_served(sim_server: LiveServer) -
     assert abs((ticks + over) - 1000 * elapsed) < 0.1 * 1000 * elapsed + 50, (ticks, over, elapsed)
     assert over / max(ticks + over, 1) < 0.75
     assert c.get("/api/state").json()["safe_state"] is False
+
+
+def test_target_handlebar_is_the_assist_level(sim_server: LiveServer) -> None:
+    """A heavier target handlebar (a milder assist) is applied bumplessly, shows in the config,
+    and is what the analysis uses: at J = 0.2 kg·m² the DOB is stable against the stuck tyre."""
+    c = sim_server.client
+    cfg = c.get("/api/config").json()
+    assert cfg["target_inertia_kgm2"] == TABLE_I_IDEAL.inertia_kgm2
+    assert c.get("/api/analysis/stability").json()["against_contact"]["stable"] is False
+    r = c.patch("/api/config", json={"target_inertia_kgm2": 0.2, "target_damping_nms_per_rad": 0.05})
+    assert r.status_code == 200, r.text
+    assert r.json()["target_inertia_kgm2"] == 0.2 and r.json()["stable"] is True
+    assert c.get("/api/analysis/stability").json()["against_contact"]["stable"] is True
+    fr = c.get("/api/analysis/frequency-response", params={"n": 20, "f_min_hz": 0.5, "f_max_hz": 5}).json()
+    # The "ideal" curve is now the heavier target: 20·log10(0.2/0.0224) ≈ 19 dB less angle per N·m.
+    lighter = c.patch("/api/config", json={"target_inertia_kgm2": TABLE_I_IDEAL.inertia_kgm2}).json()
+    assert lighter["target_inertia_kgm2"] == TABLE_I_IDEAL.inertia_kgm2
+    fr_light = c.get("/api/analysis/frequency-response", params={"n": 20, "f_min_hz": 0.5, "f_max_hz": 5}).json()
+    gap = fr_light["ideal"]["mag_db"][-1] - fr["ideal"]["mag_db"][-1]
+    assert gap == pytest.approx(20 * math.log10(0.2 / TABLE_I_IDEAL.inertia_kgm2), abs=0.5)
+    for bad in ({"target_inertia_kgm2": 0.0}, {"target_inertia_kgm2": 3.0}, {"target_damping_nms_per_rad": -1},
+                {"target_inertia_kgm2": "heavy"}):
+        assert c.patch("/api/config", json=bad).status_code == 422, bad
+    assert c.get("/api/config").json()["target_inertia_kgm2"] == TABLE_I_IDEAL.inertia_kgm2

@@ -23,10 +23,17 @@ def test_can_experiment_records_raw_frames(tmp_path: Path) -> None:
         c = live.client
         emulator.start()
         deadline = time.monotonic() + 15
-        while c.post("/api/reset").json()["safe_state"]:
-            assert time.monotonic() < deadline, "could not leave the safe state"
+        body_in = {"custom": {"mass_kg": 12.5, "assist_mode": "dob", "duration_s": 1.0}, "realtime": False}
+        while True:
+            # On a loaded machine a scheduling stall > 5 ms can latch "stale" again between the
+            # reset and the request (409: in the safe state); that is the safety working, so retry.
+            while c.post("/api/reset").json()["safe_state"]:
+                assert time.monotonic() < deadline, "could not leave the safe state"
+                time.sleep(0.05)
+            r = c.post("/api/experiments", json=body_in)
+            if r.status_code != 409 or "safe state" not in r.text or time.monotonic() > deadline:
+                break
             time.sleep(0.05)
-        r = c.post("/api/experiments", json={"custom": {"mass_kg": 12.5, "assist_mode": "dob", "duration_s": 1.0}, "realtime": False})
         assert r.status_code == 202, r.text
         assert c.post("/api/experiments", json={"condition": "frf"}).status_code == 422  # needs the sim, busy or not
         while (body := c.get(r.headers["Location"]).json())["status"] not in ("done", "failed", "cancelled"):
