@@ -1,13 +1,16 @@
-"""FastAPI dependencies (Annotated aliases): the runner, the settings, and the write guard."""
+"""FastAPI dependencies (Annotated aliases): the runner, the settings, the experiment engine, the
+capture service, and the write guard."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.auth import token_ok
+from server.experiments import ExperimentManager
+from server.experiments_capture import CaptureService
 from server.runner import LoopRunner
 from server.settings import Settings
 
@@ -18,11 +21,31 @@ _bearer = HTTPBearer(
 )
 
 
+def _app_service(request: Request, name: str, status_code: int, missing: str) -> Any:
+    """The service the lifespan put on app.state under `name`, or `status_code` with `missing`."""
+    service = getattr(request.app.state, name, None)
+    if service is None:
+        raise HTTPException(status_code, missing)
+    return service
+
+
 def get_runner(request: Request) -> LoopRunner:
-    runner: LoopRunner | None = getattr(request.app.state, "runner", None)
-    if runner is None:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the control loop is not running")
+    runner: LoopRunner = _app_service(request, "runner", status.HTTP_503_SERVICE_UNAVAILABLE, "the control loop is not running")
     return runner
+
+
+def get_experiments(request: Request) -> ExperimentManager:
+    manager: ExperimentManager = _app_service(
+        request, "experiments", status.HTTP_503_SERVICE_UNAVAILABLE, "the experiment engine is not running"
+    )
+    return manager
+
+
+def get_captures(request: Request) -> CaptureService:
+    service: CaptureService = _app_service(
+        request, "captures", status.HTTP_404_NOT_FOUND, "the capture buffer is disabled (setting captures_enabled)"
+    )
+    return service
 
 
 def get_settings(request: Request) -> Settings:
@@ -32,6 +55,8 @@ def get_settings(request: Request) -> Settings:
 
 RunnerDep = Annotated[LoopRunner, Depends(get_runner)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+ExperimentsDep = Annotated[ExperimentManager, Depends(get_experiments)]
+CapturesDep = Annotated[CaptureService, Depends(get_captures)]
 
 
 def require_write_token(

@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Body, Depends, HTTPException, Request
+from fastapi import APIRouter, Body, HTTPException
 from fastapi.responses import FileResponse
 
-from server.deps import WriteAuth
-from server.experiments_capture import CaptureService
+from server.deps import CapturesDep, WriteAuth
 from server.experiments_schemas import CaptureIn, CaptureOut, CaptureTriggerOut
 from server.schemas import RefusedOut
 
 router = APIRouter(prefix="/api", tags=["captures"])
-
-
-def get_captures(request: Request) -> CaptureService:
-    service: CaptureService | None = getattr(request.app.state, "captures", None)
-    if service is None:
-        raise HTTPException(404, "the capture buffer is disabled (setting captures_enabled)")
-    return service
-
-
-CapturesDep = Annotated[CaptureService, Depends(get_captures)]
 
 
 @router.post("/capture", response_model=CaptureTriggerOut, dependencies=[WriteAuth], status_code=202,

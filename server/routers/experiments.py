@@ -6,28 +6,18 @@ Thin: validation is in server/experiments_schemas.py, the engine in server/exper
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import FileResponse
 
-from server.deps import WriteAuth
+from server.deps import ExperimentsDep, WriteAuth
 from server.experiments import FRF_FILE, PNG_FILE, ExperimentManager
 from server.experiments_schemas import ExperimentBrief, ExperimentFrfOut, ExperimentIn, ExperimentOut
 from server.runner import ChangeRefused
 from server.schemas import RefusedOut
 
 router = APIRouter(prefix="/api/experiments", tags=["experiments"])
-
-
-def get_experiments(request: Request) -> ExperimentManager:
-    manager: ExperimentManager | None = getattr(request.app.state, "experiments", None)
-    if manager is None:
-        raise HTTPException(503, "the experiment engine is not running")
-    return manager
-
-
-ExperimentsDep = Annotated[ExperimentManager, Depends(get_experiments)]
 
 
 def _known(manager: ExperimentManager, run_id: str) -> dict[str, Any]:
