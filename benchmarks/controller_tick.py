@@ -1,68 +1,128 @@
-"""Cost of one controller tick (compute + commit), per assist mode, and of the stability guard.
+"""Cost of one control step per assist mode, and of the off-loop work a configuration change needs.
 
-Run: python benchmarks/controller_tick.py  — prints the machine, the date and the figures.
+    python benchmarks/controller_tick.py [--ticks 50000] [--smoke] [--out FILE]
+
+Per mode, on a recorded-like input (θ_H a 0.5 rad, 0.16 Hz sine with encoder quantisation, the
+torque sensor a sine with noise), each step timed with perf_counter_ns:
+
+* step  = estimator + assist law (`AssistController.compute`) + the safety limiter
+          (`TorqueLimiter.step`) + the commit of the applied torque (`AssistController.commit`):
+          the control arithmetic of one tick;
+* tick  = the whole `LoopCore.tick` (the step plus the safety checks, event bookkeeping and the
+          telemetry row), on a `SensorSample`.
+
+The bar is p99 ≤ 50 µs for the step (≤ 5 % of the 1 ms period). Then the mean cost of the
+stability guard, `prepare` (discretise a new ω_c, request thread) and `reconfigure` (at the tick
+boundary, loop thread).
 """
 
 from __future__ import annotations
 
-import datetime
+import gc
 import math
-import os
-import platform
+import sys
 import time
+from pathlib import Path
+from typing import Any
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.analysis import stability
-from controller.assist import AssistConfig, AssistController, AssistMode
+import numpy as np  # noqa: E402
 
+from benchmarks.common import Bar, finish, machine, now_utc, parser  # noqa: E402
+from controller.analysis import stability  # noqa: E402
+from controller.assist import AssistConfig, AssistController, AssistMode  # noqa: E402
+from controller.limiter import LimiterConfig, TorqueLimiter  # noqa: E402
+from controller.loop import LoopCore, TickInputs  # noqa: E402
+from hwio.base import Health, SensorSample  # noqa: E402
 
-def machine() -> str:
-    model = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
+COUNT_RAD = 2 * math.pi / 10_000
 
 
-def tick_cost_us(mode: AssistMode, ticks: int = 50_000) -> tuple[float, float, float]:
+def _inputs(ticks: int) -> tuple[list[float], list[float]]:
+    rng = np.random.default_rng(0)
+    t = np.arange(ticks) * 1e-3
+    theta = np.round(0.5 * np.sin(2 * math.pi * 0.16 * t) / COUNT_RAD) * COUNT_RAD
+    torque = 3.0 * np.sin(2 * math.pi * 0.16 * t + 0.3) + 0.02 * rng.standard_normal(ticks)
+    return theta.tolist(), torque.tolist()
+
+
+def _summary(ns: np.ndarray) -> dict[str, float]:
+    us = ns / 1000.0
+    return {"p50": float(np.median(us)), "p99": float(np.percentile(us, 99)), "p999": float(np.percentile(us, 99.9)),
+            "max": float(us.max()), "mean": float(us.mean())}
+
+
+def step_cost(mode: AssistMode, ticks: int) -> dict[str, float]:
+    """Estimator + law + limiter + commit per tick, µs."""
     controller = AssistController(AssistConfig(mode=mode))
-    samples = np.empty(ticks)
+    limiter = TorqueLimiter(LimiterConfig())
+    theta, torque = _inputs(ticks)
+    samples = np.empty(ticks, dtype=np.int64)
+    clock = time.perf_counter_ns
+    controller.settle(theta[0], 0.0)
     for k in range(ticks):
-        theta = 0.5 * math.sin(k * 1e-3)
-        t0 = time.perf_counter_ns()
-        out = controller.compute(theta, 0.1)
-        controller.commit(max(-10.0, min(10.0, out.motor_torque_cmd_nm)))
-        samples[k] = time.perf_counter_ns() - t0
-    us = samples / 1000.0
-    return float(np.median(us)), float(np.percentile(us, 99)), float(us.max())
+        t0 = clock()
+        out = controller.compute(theta[k], torque[k])
+        applied = limiter.step(out.motor_torque_cmd_nm, 1e-3).applied_nm
+        controller.commit(applied)
+        samples[k] = clock() - t0
+    return _summary(samples)
 
 
-def main() -> None:
-    print(f"# controller tick — {machine()} — {datetime.date.today().isoformat()}")
+def tick_cost(mode: AssistMode, ticks: int) -> dict[str, float]:
+    """The whole LoopCore.tick per tick, µs (sample objects built outside the timed span)."""
+    core = LoopCore(AssistConfig(mode=mode), LimiterConfig())
+    theta, torque = _inputs(ticks)
+    samples_in = [SensorSample(t_s=k * 1e-3, theta_h_rad=theta[k], theta_m_rad=theta[k], rider_torque_nm=torque[k],
+                               roll_rad=0.0, roll_rate_rad_s=0.0, age_s=0.0, health=Health.OK, detail="")
+                  for k in range(ticks)]
+    inputs = TickInputs(wall_t=0.0, dt_s=1e-3)
+    samples = np.empty(ticks, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for k in range(ticks):
+        t0 = clock()
+        core.tick(samples_in[k], inputs)
+        samples[k] = clock() - t0
+    return _summary(samples)
+
+
+def main() -> int:
+    ap = parser(__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=50_000)
+    args = ap.parse_args()
+    ticks = 2_000 if args.smoke else args.ticks
+    started = now_utc()
+    print(f"# controller step — {machine()}", flush=True)
+    figures: dict[str, Any] = {"step_us": {}, "tick_us": {}}
+    gc.collect()
     for mode in AssistMode:
-        p50, p99, worst = tick_cost_us(mode)
-        print(f"tick {mode.value:24s} p50 {p50:6.1f} µs  p99 {p99:6.1f} µs  max {worst:7.1f} µs")
+        figures["step_us"][mode.value] = step_cost(mode, ticks)
+        figures["tick_us"][mode.value] = tick_cost(mode, ticks)
+        s, t = figures["step_us"][mode.value], figures["tick_us"][mode.value]
+        print(f"  {mode.value:24s} step p50 {s['p50']:5.1f} p99 {s['p99']:5.1f} max {s['max']:7.1f} µs | "
+              f"LoopCore.tick p50 {t['p50']:5.1f} p99 {t['p99']:5.1f} µs", flush=True)
+    n = 3 if args.smoke else 30
     t0 = time.perf_counter()
-    n = 50
-    for _ in range(n):
-        stability(AssistConfig(omega_c_hz=12.0))
-    print(f"stability guard (continuous + discrete poles): {1000 * (time.perf_counter() - t0) / n:.1f} ms per call")
+    for i in range(n):
+        stability(AssistConfig(omega_c_hz=8.0 + 0.01 * i))
+    figures["stability_guard_ms"] = 1e3 * (time.perf_counter() - t0) / n
     controller = AssistController(AssistConfig())
     t0 = time.perf_counter()
-    prepared = [controller.prepare(AssistConfig(omega_c_hz=fc)) for fc in (9.0, 8.0) * n]
-    t1 = time.perf_counter()
+    prepared = [controller.prepare(AssistConfig(omega_c_hz=8.0 + 0.01 * i)) for i in range(n)]
+    figures["prepare_ms"] = 1e3 * (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
     for p in prepared:
         controller.reconfigure(p)
-    t2 = time.perf_counter()
-    print(f"prepare (discretise, off the loop): {1e3 * (t1 - t0) / (2 * n):.1f} ms per call")
-    print(f"reconfigure with a prepared config (at the tick boundary): {1e6 * (t2 - t1) / (2 * n):.0f} µs per call")
+    figures["reconfigure_us"] = 1e6 * (time.perf_counter() - t0) / n
+    worst_mode = max(figures["step_us"], key=lambda m: figures["step_us"][m]["p99"])
+    bars = [Bar(f"control step p99, worst mode ({worst_mode})", figures["step_us"][worst_mode]["p99"], 50.0, "<=", "µs")]
+    bars += [Bar(f"control step p99, {m}", figures["step_us"][m]["p99"], 50.0, "<=", "µs") for m in figures["step_us"]]
+    notes = [f"guard {figures['stability_guard_ms']:.1f} ms and prepare {figures['prepare_ms']:.1f} ms run in the request "
+             f"thread; reconfigure {figures['reconfigure_us']:.0f} µs runs at the tick boundary"]
+    finish("controller_tick", args, {"ticks": ticks}, figures, bars, notes, started)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

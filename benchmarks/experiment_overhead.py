@@ -9,18 +9,21 @@ is the share of each period the tick uses.
 
 from __future__ import annotations
 
-import argparse
-import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from controller.assist import AssistConfig
-from controller.limiter import LimiterConfig
-from hwio.sim import SimBike
-from server.experiments import RowBuffer
-from server.recording import CaptureBuffer, Recorder
-from server.runner import LoopRunner
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import finish, now_utc, parser  # noqa: E402
+
+from controller.assist import AssistConfig  # noqa: E402
+from controller.limiter import LimiterConfig  # noqa: E402
+from hwio.sim import SimBike  # noqa: E402
+from server.experiments import RowBuffer  # noqa: E402
+from server.recording import CaptureBuffer, Recorder  # noqa: E402
+from server.runner import LoopRunner  # noqa: E402
 
 
 def throughput(seconds: float, sinks: str, tmp: Path) -> float:
@@ -51,14 +54,19 @@ def throughput(seconds: float, sinks: str, tmp: Path) -> float:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--seconds", type=float, default=3.0)
-    args = p.parse_args()
-    print(f"{platform.processor() or platform.machine()}, Python {platform.python_version()}")
+    ap = parser(__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3.0)
+    args = ap.parse_args()
+    seconds = 0.5 if args.smoke else args.seconds
+    started = now_utc()
+    figures: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as d:
         for sinks in ("none", "capture", "all"):
-            rate = throughput(args.seconds, sinks, Path(d))
-            print(f"sinks={sinks:8s} {rate:8.0f} ticks/s  ({1e6 / rate:6.1f} µs per tick)")
+            rate = throughput(seconds, sinks, Path(d))
+            figures[f"ticks_per_s_{sinks}"] = rate
+            figures[f"us_per_tick_{sinks}"] = 1e6 / rate
+            print(f"sinks={sinks:8s} {rate:8.0f} ticks/s  ({1e6 / rate:6.1f} µs per tick)", flush=True)
+    finish("experiment_overhead", args, {"seconds": seconds}, figures, [], [], started)
 
 
 if __name__ == "__main__":

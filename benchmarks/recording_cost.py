@@ -11,23 +11,22 @@
 
     python benchmarks/recording_cost.py [--duration 10] [--rows 200000]
 
-Prints a JSON summary (machine, date, numbers).
+Prints the figures and writes them as JSON (benchmarks/common.py).
 """
 
 from __future__ import annotations
 
-import argparse
-import datetime
 import json
 import math
-import os
-import platform
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import finish, now_utc, parser  # noqa: E402
 from typing import Any
 
 import numpy as np
@@ -35,16 +34,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from server.recording import CaptureBuffer, Recorder  # noqa: E402
-
-
-def _machine() -> dict[str, Any]:
-    model = ""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
-        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "")
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return {"nproc": os.cpu_count(), "cpu_model": model, "python": platform.python_version(), "platform": platform.platform()}
 
 
 def _row(i: int) -> tuple[float, ...]:
@@ -149,21 +138,23 @@ def throughput(n_rows: int, run_dir: Path) -> dict[str, Any]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = parser(__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per 1 kHz run")
     ap.add_argument("--rows", type=int, default=200_000, help="rows for the throughput run")
     args = ap.parse_args()
+    if args.smoke:
+        args.duration, args.rows = 1.0, 5_000
+    started = now_utc()
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
-        result = {
-            "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "machine": _machine(),
+        figures = {
             "loop_baseline": loop_run(args.duration, False, base / "a"),
             "loop_recording": loop_run(args.duration, True, base / "b"),
             "writer_throughput": throughput(args.rows, base / "c"),
-            "tight_loop": offer_tight(100_000, base / "d"),
+            "tight_loop": offer_tight(2_000 if args.smoke else 100_000, base / "d"),
         }
-    print(json.dumps(result, indent=2))
+    print(json.dumps(figures, indent=2))
+    finish("recording_cost", args, {"duration_s": args.duration, "rows": args.rows}, figures, [], [], started)
 
 
 if __name__ == "__main__":

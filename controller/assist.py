@@ -186,6 +186,15 @@ class AssistController:
         }
         self._theta_blocks = [(n, b) for n, b in self._blocks.items() if BLOCK_INPUT[n] == _THETA]
         self._torque_blocks = [(n, b) for n, b in self._blocks.items() if BLOCK_INPUT[n] == _TORQUE]
+        # Per-tick plan (see _plan_law): bound methods and (slot, weight) pairs instead of dicts by name.
+        self._theta_steps = tuple(b.step for _, b in self._theta_blocks)
+        self._torque_outputs = tuple(b.output for _, b in self._torque_blocks)
+        self._torque_updates = tuple(b.update for _, b in self._torque_blocks)
+        self._all_sections = tuple(s for b in self._blocks.values() for s in b.sections)
+        slot = {n: i for i, (n, _) in enumerate(self._theta_blocks + self._torque_blocks)}
+        self._slot = slot
+        self._estimate_terms = tuple((slot[n], w) for n, w in ESTIMATE_WEIGHTS.items())
+        self._plan_law(config)
         self._pending = False
 
     @property
@@ -196,6 +205,12 @@ class AssistController:
     def blocks(self) -> dict[str, SectionCascade]:
         return self._blocks
 
+    def _plan_law(self, config: AssistConfig) -> None:
+        """Precompute the law's terms for `config` (its mode and gain), so a tick looks up nothing by name."""
+        weights, w_est, w_sensor = law_weights(config.mode, config.proportional_gain)
+        self._law_terms = tuple((self._slot[n], w) for n, w in weights.items())
+        self._w_est, self._w_sensor = w_est, w_sensor
+
     def compute(self, theta_h_rad: float, rider_torque_sensor_nm: float = 0.0) -> AssistOutput:
         """One tick: T̂_H and the law's T_M from θ_H(k) (rad) and the torque sensor (N·m).
 
@@ -203,19 +218,27 @@ class AssistController:
         """
         if self._pending:
             raise RuntimeError("compute() called twice without commit()")
-        outputs = {name: block.step(theta_h_rad) for name, block in self._theta_blocks}
-        for name, block in self._torque_blocks:
-            outputs[name] = block.output(0.0)  # no feedthrough: the input is irrelevant here
-        estimate = sum(w * outputs[n] for n, w in ESTIMATE_WEIGHTS.items())
-        weights, w_est, w_sensor = law_weights(self._config.mode, self._config.proportional_gain)
-        command = sum(w * outputs[n] for n, w in weights.items()) + w_est * estimate + w_sensor * rider_torque_sensor_nm
+        # block outputs by slot: the angle-fed blocks stepped, then the torque-fed ones (no
+        # feedthrough: their input is irrelevant here)
+        step_a, step_b, step_c = self._theta_steps  # block_specs has 3 angle-fed and 2 torque-fed blocks
+        output_a, output_b = self._torque_outputs
+        outputs = [step_a(theta_h_rad), step_b(theta_h_rad), step_c(theta_h_rad), output_a(0.0), output_b(0.0)]
+        # Σ w·y accumulated from int 0, left to right: the terms and order of the sum() this replaced
+        # (bit-identical to it on Python 3.11, whose sum() of floats adds sequentially)
+        estimate = 0
+        for i, w in self._estimate_terms:
+            estimate = estimate + w * outputs[i]
+        command = 0
+        for i, w in self._law_terms:
+            command = command + w * outputs[i]
+        command = command + self._w_est * estimate + self._w_sensor * rider_torque_sensor_nm
         self._pending = True
         return AssistOutput(motor_torque_cmd_nm=command, rider_torque_est_nm=estimate)
 
     def commit(self, motor_torque_applied_nm: float) -> None:
         """Finish the tick with the torque the drive was actually given (after the limiter), N·m."""
-        for _, block in self._torque_blocks:
-            block.update(motor_torque_applied_nm)
+        for update in self._torque_updates:
+            update(motor_torque_applied_nm)
         self._pending = False
 
     def prepare(self, config: AssistConfig) -> "PreparedConfig":
@@ -251,6 +274,7 @@ class AssistController:
             for name, block in self._blocks.items():
                 block.retune(prepared.coefficients[name])
         self._config = new_config
+        self._plan_law(new_config)
 
     def settle(self, theta_h_rad: float, motor_torque_nm: float = 0.0) -> None:
         """Put every block at rest for a handlebar held at θ_H (rad) under a constant T_M (N·m).
@@ -270,9 +294,11 @@ class AssistController:
         self._pending = False
 
     def state_is_finite(self) -> bool:
-        return all(
-            math.isfinite(s.x1) and math.isfinite(s.x2) for b in self._blocks.values() for s in b.sections
-        )
+        isfinite = math.isfinite
+        for s in self._all_sections:  # a flat loop: this runs every tick
+            if not (isfinite(s.x1) and isfinite(s.x2)):
+                return False
+        return True
 
 
 def controller_state_space(

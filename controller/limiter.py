@@ -65,7 +65,10 @@ class LimiterOutput:
 
 
 def _clamp(value: float, bound: float) -> float:
-    return min(max(value, -bound), bound)
+    """min(max(value, −bound), bound), NaN passing through, written out to avoid two builtin calls."""
+    low = -bound
+    value = low if low > value else value  # = max(value, low): max keeps its first argument unless beaten
+    return bound if bound < value else value  # = min(value, bound)
 
 
 class TorqueLimiter:

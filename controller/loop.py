@@ -264,7 +264,7 @@ class LoopCore:
 
         if sample is None:
             self._enter(SafeCause.BACKEND_ERROR, inputs.error or "read() failed", t, st)
-        elif not sample.usable:
+        elif sample.health and not sample.usable:  # health 0 (OK) is usable: skip the property's slow flag arithmetic
             cause = cause_from_health(sample.health) or SafeCause.IMPLAUSIBLE
             self._enter(cause, sample.detail or f"sample health {sample.health!r}", t, st)
         elif not math.isfinite(sample.theta_h_rad):

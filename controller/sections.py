@@ -302,24 +302,28 @@ class SectionCascade:
         """True when the output at tick k depends on the input at tick k."""
         return all(section.d != 0.0 for section in self.sections)
 
+    # The three per-tick methods below inline `DiscreteSection.output`/`update` (same expressions, same
+    # order, so bit-identical results): they run for 12 sections every tick and the two method calls
+    # per section cost more than the arithmetic. Keep them in step with DiscreteSection.
+
     def output(self, u: float) -> float:
         """y(k) for input u(k), state unchanged."""
-        for section in self.sections:
-            u = section.output(u)
+        for s in self.sections:
+            u = s.c1 * s.x1 + s.c2 * s.x2 + s.d * u
         return u
 
     def update(self, u: float) -> None:
         """Advance one tick with input u(k)."""
-        for section in self.sections:
-            y = section.output(u)
-            section.update(u)
-            u = y
+        self.step(u)
 
     def step(self, u: float) -> float:
         """`output` then `update` in one pass; returns y(k)."""
-        for section in self.sections:
-            y = section.output(u)
-            section.update(u)
+        for s in self.sections:
+            x1, x2 = s.x1, s.x2
+            y = s.c1 * x1 + s.c2 * x2 + s.d * u
+            s.x1 = s.a11 * x1 + s.a12 * x2 + s.b1 * u
+            s.x2 = s.a21 * x1 + s.a22 * x2 + s.b2 * u
+            s.last_input = u
             u = y
         return u
 

@@ -58,7 +58,7 @@ class TelemetryRing:
     def append(self, row: tuple[float, ...]) -> None:
         """Write one tick (values in `FIELDS` order; None → NaN). Loop thread only."""
         slot = self._count % self.capacity
-        self._rows[slot] = [math.nan if v is None else v for v in row]
+        self._rows[slot] = row  # numpy stores None in a float64 array as NaN (the same NaN as math.nan)
         self._count += 1
 
     def latest(self) -> dict[str, float] | None:

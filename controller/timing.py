@@ -29,9 +29,10 @@ class Distribution:
     p50: float | None
     p99: float | None
     max: float | None
+    p999: float | None = None
 
     def as_dict(self) -> dict[str, float | None]:
-        return {"mean": self.mean, "p50": self.p50, "p99": self.p99, "max": self.max}
+        return {"mean": self.mean, "p50": self.p50, "p99": self.p99, "p999": self.p999, "max": self.max}
 
 
 class _Histogram:
@@ -67,14 +68,15 @@ class _Histogram:
             p50=self._quantile(counts, 0.5),
             p99=self._quantile(counts, 0.99),
             max=self.max,
+            p999=self._quantile(counts, 0.999),
         )
 
 
 def _dist(values: np.ndarray) -> Distribution:
     if values.size == 0:
         return Distribution(None, None, None, None)
-    p50, p99 = np.percentile(values, [50.0, 99.0])
-    return Distribution(float(values.mean()), float(p50), float(p99), float(values.max()))
+    p50, p99, p999 = np.percentile(values, [50.0, 99.0, 99.9])
+    return Distribution(float(values.mean()), float(p50), float(p99), float(values.max()), float(p999))
 
 
 class LoopTiming:
@@ -95,6 +97,10 @@ class LoopTiming:
         self._late = np.zeros(ring_ticks)
         self._compute = np.zeros(ring_ticks)
         self._missed = np.zeros(ring_ticks, dtype=np.int64)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything recorded (call from the thread that records, e.g. at a tick boundary)."""
         self._n = 0
         self._h_period = _Histogram()
         self._h_late = _Histogram()
@@ -104,6 +110,10 @@ class LoopTiming:
         """Deadlines missed (cycles skipped), since start."""
         self.overrun_ticks = 0
         """Ticks after which at least one cycle was skipped, since start."""
+        self.late_ticks = 0
+        """Ticks that started more than one nominal period after their deadline, since start."""
+        self.first_tick_s: float | None = None
+        self.last_tick_s: float | None = None
 
     def record(self, t_s: float, period_s: float | None, lateness_s: float, compute_s: float, missed: int) -> None:
         """One tick: start time (monotonic, s), measured period since the previous tick start
@@ -117,6 +127,11 @@ class LoopTiming:
         self._missed[i] = missed
         self._n += 1
         self.ticks += 1
+        if self.first_tick_s is None:
+            self.first_tick_s = t_s
+        self.last_tick_s = t_s
+        if self.period_s is not None and lateness_s > self.period_s:
+            self.late_ticks += 1
         if period_s is not None:
             self._h_period.add(period_s)
         self._h_late.add(lateness_s)
@@ -145,6 +160,9 @@ class LoopTiming:
             "overruns": self.overruns,
             "overrun_ticks": self.overrun_ticks,
             "overrun_fraction": self.overruns / (self.ticks + self.overruns) if self.ticks else 0.0,
+            "late_ticks": self.late_ticks,
+            "first_tick_s": self.first_tick_s,
+            "last_tick_s": self.last_tick_s,
             "since_start": {
                 "period_s": self._h_period.summary().as_dict(),
                 "lateness_s": self._h_late.summary().as_dict(),

@@ -114,7 +114,10 @@ class GroundParams:
         return lever * math.sin(roll_rad)
 
     def balance_roll_rad(self, handlebar_rad: float) -> float:
-        """φ_static + φ_bal: the lean the rider steers towards at this handlebar angle, rad."""
+        """φ_static + φ_bal: the lean the rider steers towards at this handlebar angle, rad.
+
+        (`hwio.sim.SimBike._advance` inlines this expression for speed: change both together.)
+        """
         steer = handlebar_rad * math.cos(math.radians(self.steering_axis_tilt_deg))
         return self.static_roll_rad + math.atan(self.speed_m_s**2 * steer / (GRAVITY_M_S2 * self.wheelbase_m))
 
@@ -133,7 +136,10 @@ class TyreScrub:
         self.twist_rad = min(max(self.twist_rad, -self.max_twist_rad), self.max_twist_rad)
 
     def advance(self, handlebar_rate_rad_s: float, dt_s: float) -> float:
-        """Move the patch with the handlebar for dt_s and return the scrub torque k_t·δ, N·m."""
+        """Move the patch with the handlebar for dt_s and return the scrub torque k_t·δ, N·m.
+
+        (`hwio.sim.SimBike._advance` inlines this on local variables for speed: change both together.)
+        """
         twist = self.twist_rad + handlebar_rate_rad_s * dt_s
         limit = self.max_twist_rad
         twist = limit if twist > limit else (-limit if twist < -limit else twist)

@@ -58,7 +58,8 @@ def _finite(name: str, value: Any, low: float | None = None, high: float | None 
 
 def _min_jerk(fraction: float) -> tuple[float, float]:
     """Minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ and ds/dτ, for τ in [0, 1]."""
-    t = min(max(fraction, 0.0), 1.0)
+    # = min(max(fraction, 0.0), 1.0), without two builtin calls (it runs every sim substep)
+    t = 0.0 if 0.0 > fraction else (1.0 if 1.0 < fraction else fraction)
     s = t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
     ds = 30.0 * t * t * (1.0 - t) * (1.0 - t)
     return s, ds
@@ -269,6 +270,8 @@ class Rider:
     The parameter `t0_s` (any profile; s of sim time, default 0) starts the profile at t0_s
     instead of t = 0: before it an aim rider holds the profile's initial aim and a torque rider
     applies nothing. An experiment uses it to start a condition at the current sim time.
+
+    Profile, impedance and t0_s are fixed at construction (the sim builds a new Rider on a change).
     """
 
     def __init__(self, name: str, params: Mapping[str, Any] | None, impedance: RiderImpedance) -> None:
@@ -285,15 +288,46 @@ class Rider:
                 raise ValueError(f"bad parameters for rider profile {name!r}: {exc}") from None
         else:
             self._profile = make_profile(name, params)
+        self._fast_torque = self._make_torque_function()
+
+    def _make_torque_function(self) -> Callable[[float, float, float], float]:
+        """`torque` as one closure over locals: the sim calls it every substep (10 per tick), where the
+        method → profile → `RiderImpedance.torque` chain cost a third of the substep. Same arithmetic,
+        in the same order, as `RiderImpedance.torque` (so the results are bit-identical)."""
+        t0 = self.t0_s
+        profile, torque_fn = self._profile, self._torque_fn
+        if profile is None:
+            assert torque_fn is not None
+
+            def open_loop(t_s: float, theta_rad: float, omega_rad_s: float) -> float:
+                tau = t_s - t0
+                return torque_fn(tau) if tau >= 0.0 else 0.0
+
+            return open_loop
+        stiffness = self.impedance.stiffness_nm_per_rad
+        damping = self.impedance.damping_nms_per_rad
+        limit = self.impedance.max_torque_nm
+        held_aim = profile(0.0)[0]  # before t0 the rider holds the profile's initial aim (profiles are pure)
+
+        def impedance(t_s: float, theta_rad: float, omega_rad_s: float) -> float:
+            tau = t_s - t0
+            if tau >= 0.0:
+                theta_ref, omega_ref = profile(tau)
+            else:
+                theta_ref, omega_ref = held_aim, 0.0
+            t = stiffness * (theta_ref - theta_rad) + damping * (omega_ref - omega_rad_s)
+            return limit if t > limit else (-limit if t < -limit else t)
+
+        return impedance
+
+    @property
+    def torque_function(self) -> Callable[[float, float, float], float]:
+        """`torque` as a plain function (t_s, θ_H, ω_H) → T_H, for hot loops that call it many times."""
+        return self._fast_torque
 
     def torque(self, t_s: float, theta_rad: float, omega_rad_s: float) -> float:
         """T_H, N·m, at time t_s with the handlebar at θ_H (rad), ω_H (rad/s)."""
-        tau = t_s - self.t0_s
-        if self._profile is not None:
-            theta_ref, omega_ref = self._profile(tau) if tau >= 0.0 else (self._profile(0.0)[0], 0.0)
-            return self.impedance.torque(theta_ref, omega_ref, theta_rad, omega_rad_s)
-        assert self._torque_fn is not None
-        return self._torque_fn(tau) if tau >= 0.0 else 0.0
+        return self._fast_torque(t_s, theta_rad, omega_rad_s)
 
     def aim_rad(self, t_s: float) -> float | None:
         """θ_ref, rad (None for an open-loop torque rider, who aims at nothing)."""

@@ -44,7 +44,7 @@ from controller.params import (
     handlebar_for_mass,
 )
 from hwio.base import BackendCounters, BikeIO, Health, SensorSample
-from hwio.ground import GroundParams, TyreScrub
+from hwio.ground import GRAVITY_M_S2, GroundParams, TyreScrub
 from hwio.rider import Rider, RiderImpedance
 
 TWO_PI = 2.0 * math.pi
@@ -227,7 +227,8 @@ class SimTruth:
 def _friction_step(omega: float, force: float, inertia: float, coulomb: float, static: float, h: float) -> float:
     """One semi-implicit velocity update of an axis with Karnopp dry friction, rad/s.
 
-    `force` is the sum of every non-friction torque on the axis, N·m.
+    `force` is the sum of every non-friction torque on the axis, N·m. (`SimBike._advance` runs an
+    inlined copy of this, for speed: keep the two identical.)
     """
     if -STICK_WINDOW_RAD_S < omega < STICK_WINDOW_RAD_S:
         if -static <= force <= static:
@@ -276,6 +277,8 @@ class SimBike(BikeIO):
         self._ground = ground
         self._lean_per_sin_roll_nm = ground.lean_torque_nm(config.mass_kg, math.pi / 2)
         self._rider = Rider(config.rider_profile, config.rider_params, config.rider)
+        self._rider_torque_fn = self._rider.torque_function
+        self._dt_s = config.dt_s  # sample_hz never changes, but read() should not recompute it twice a tick
         if reseed or config.sensors.seed != self._config.sensors.seed:
             self._rng = random.Random(config.sensors.seed)
         self._config = config
@@ -313,9 +316,9 @@ class SimBike(BikeIO):
         """The sample at t_k; every call after the first first advances one period."""
         with self._lock:
             if self._started:
-                self._advance(self._config.dt_s)
+                self._advance(self._dt_s)
                 self._tick += 1
-                self._t_s = self._tick * self._config.dt_s  # from the count, so time never drifts
+                self._t_s = self._tick * self._dt_s  # from the count, so time never drifts
             self._started = True
             return self._sample()
 
@@ -363,9 +366,17 @@ class SimBike(BikeIO):
     # --- internals -----------------------------------------------------------------------
 
     def _rider_torque(self, t_s: float) -> float:
-        return self._rider.torque(t_s, self._theta_h, self._omega_h)
+        return self._rider_torque_fn(t_s, self._theta_h, self._omega_h)
 
     def _advance(self, period_s: float) -> None:
+        """Integrate one period with `substeps` semi-implicit Euler steps (see the module docstring).
+
+        This is the simulator's hot loop (10 substeps per tick at 1 kHz), so `_friction_step`,
+        `TyreScrub.advance`/`torque_nm` and `GroundParams.balance_roll_rad` are inlined here on
+        local variables: the calls cost about as much as the arithmetic. The expressions are those
+        functions' own, term for term and in the same order, so the results are bit-identical;
+        change them together.
+        """
         cfg = self._config
         n = cfg.substeps
         h = period_s / n
@@ -374,11 +385,19 @@ class SimBike(BikeIO):
         jm, cm, fm = self._motor.inertia_kgm2, self._motor.viscous_nms_per_rad, self._motor.coulomb_nm
         fh, fm = fh * cfg.dry_friction_scale, fm * cfg.dry_friction_scale
         fh_static, fm_static = fh * cfg.stiction_ratio, fm * cfg.stiction_ratio
-        rider_torque = self._rider.torque
+        window = STICK_WINDOW_RAD_S
+        rider_torque = self._rider_torque_fn
         scrub = self._scrub
+        kt, max_twist, twist = scrub.stiffness, scrub.max_twist_rad, scrub.twist_rad
         lean_per_sin = self._lean_per_sin_roll_nm
         ground = self._ground
+        # balance_roll_rad(θ) = static + atan(v²·(θ·cos λ) / (g·b)), with its constant factors hoisted
+        static_roll = ground.static_roll_rad
+        cos_tilt = math.cos(math.radians(ground.steering_axis_tilt_deg))
+        speed_sq = ground.speed_m_s**2
+        g_wheelbase = GRAVITY_M_S2 * ground.wheelbase_m
         tau_roll = ground.roll_time_constant_s
+        sin, atan = math.sin, math.atan
         roll = self._roll
         roll_rate = self._roll_rate
         t_m = self._motor_cmd_nm
@@ -387,15 +406,34 @@ class SimBike(BikeIO):
         for i in range(n):
             t_h = rider_torque(t0 + i * h, th, wh)
             spring = k * (tm - th)
-            force_h = t_h + spring - ch * wh - scrub.torque_nm + lean_per_sin * math.sin(roll)
+            force_h = t_h + spring - ch * wh - kt * twist + lean_per_sin * sin(roll)
             force_m = t_m - spring - cm * wm
-            wh = _friction_step(wh, force_h, jh, fh, fh_static, h)
-            wm = _friction_step(wm, force_m, jm, fm, fm_static, h)
+            # wh = _friction_step(wh, force_h, jh, fh, fh_static, h)
+            if -window < wh < window:
+                if -fh_static <= force_h <= fh_static:
+                    wh = 0.0
+                else:
+                    wh = wh + h * (force_h - (fh if force_h > 0.0 else -fh)) / jh
+            else:
+                new = wh + h * (force_h - (fh if wh > 0.0 else -fh)) / jh
+                wh = 0.0 if (new > 0.0) != (wh > 0.0) else new
+            # wm = _friction_step(wm, force_m, jm, fm, fm_static, h)
+            if -window < wm < window:
+                if -fm_static <= force_m <= fm_static:
+                    wm = 0.0
+                else:
+                    wm = wm + h * (force_m - (fm if force_m > 0.0 else -fm)) / jm
+            else:
+                new = wm + h * (force_m - (fm if wm > 0.0 else -fm)) / jm
+                wm = 0.0 if (new > 0.0) != (wm > 0.0) else new
             th += h * wh
             tm += h * wm
-            scrub.advance(wh, h)
-            roll_rate = (ground.balance_roll_rad(th) - roll) / tau_roll
+            # scrub.advance(wh, h)
+            twist = twist + wh * h
+            twist = max_twist if twist > max_twist else (-max_twist if twist < -max_twist else twist)
+            roll_rate = (static_roll + atan(speed_sq * (th * cos_tilt) / g_wheelbase) - roll) / tau_roll
             roll += h * roll_rate
+        scrub.twist_rad = twist
         self._theta_h, self._omega_h, self._theta_m, self._omega_m = th, wh, tm, wm
         self._roll, self._roll_rate = roll, roll_rate
 
@@ -421,7 +459,8 @@ class SimBike(BikeIO):
                 measurement, age = previous, self._config.dt_s
         theta_h, theta_m, torque = measurement
         health, detail = Health.OK, ""
-        if not all(math.isfinite(v) for v in (self._theta_h, self._omega_h, self._theta_m, self._omega_m)):
+        isfinite = math.isfinite
+        if not (isfinite(self._theta_h) and isfinite(self._omega_h) and isfinite(self._theta_m) and isfinite(self._omega_m)):
             health, detail = Health.IMPLAUSIBLE, "simulation state is not finite"
         return SensorSample(
             t_s=self._t_s,

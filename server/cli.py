@@ -37,6 +37,10 @@ def _add_serve(sub: Any) -> None:
     p.add_argument("--heartbeat-timeout", type=float, default=None, dest="heartbeat_timeout_s",
                    help="require a client heartbeat (POST /api/heartbeat) at least this often, s")
     p.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority 1-99 for the loop thread (needs CAP_SYS_NICE)")
+    p.add_argument("--loop-spin-us", type=float, default=None, help="busy-wait before each deadline, µs (default 200)")
+    p.add_argument("--gil-switch-us", type=float, default=None, help="sys.setswitchinterval while the loop runs, µs (default 200)")
+    p.add_argument("--no-gc-freeze", action="store_false", default=None, dest="gc_freeze",
+                   help="do not gc.freeze() the startup heap (for measuring its effect)")
     p.add_argument("--log-level", default="info", help="uvicorn log level")
 
 
@@ -79,6 +83,9 @@ def serve(args: argparse.Namespace) -> int:
             "free_run": args.free_run,
             "heartbeat_timeout_s": args.heartbeat_timeout_s,
             "rt_priority": args.rt_priority,
+            "loop_spin_us": args.loop_spin_us,
+            "gil_switch_us": args.gil_switch_us,
+            "gc_freeze": args.gc_freeze,
         }.items()
         if value is not None
     }

@@ -1,5 +1,10 @@
 """FastAPI dependencies (Annotated aliases): the runner, the settings, the experiment engine, the
-capture service, and the write guard."""
+capture service, and the write guard.
+
+All are `async def`: they only read app.state and compare a token, never block, and FastAPI runs a
+plain `def` dependency in its thread pool — one thread hand-off (and GIL hand-over) per dependency
+per request, which the 1 kHz loop thread would otherwise have to compete with.
+"""
 
 from __future__ import annotations
 
@@ -29,26 +34,26 @@ def _app_service(request: Request, name: str, status_code: int, missing: str) ->
     return service
 
 
-def get_runner(request: Request) -> LoopRunner:
+async def get_runner(request: Request) -> LoopRunner:
     runner: LoopRunner = _app_service(request, "runner", status.HTTP_503_SERVICE_UNAVAILABLE, "the control loop is not running")
     return runner
 
 
-def get_experiments(request: Request) -> ExperimentManager:
+async def get_experiments(request: Request) -> ExperimentManager:
     manager: ExperimentManager = _app_service(
         request, "experiments", status.HTTP_503_SERVICE_UNAVAILABLE, "the experiment engine is not running"
     )
     return manager
 
 
-def get_captures(request: Request) -> CaptureService:
+async def get_captures(request: Request) -> CaptureService:
     service: CaptureService = _app_service(
         request, "captures", status.HTTP_404_NOT_FOUND, "the capture buffer is disabled (setting captures_enabled)"
     )
     return service
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
@@ -59,7 +64,7 @@ ExperimentsDep = Annotated[ExperimentManager, Depends(get_experiments)]
 CapturesDep = Annotated[CaptureService, Depends(get_captures)]
 
 
-def require_write_token(
+async def require_write_token(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:

@@ -73,6 +73,8 @@ def build_runner(settings: Settings, backend: BikeIO) -> LoopRunner:
         telemetry_capacity=settings.telemetry_capacity,
         start_in_safe_state=settings.start_in_safe_state,
         rt_priority=settings.rt_priority,
+        spin_s=settings.loop_spin_us * 1e-6,
+        gil_switch_s=settings.gil_switch_us * 1e-6,
     )
 
 
@@ -119,19 +121,41 @@ def stop_experiments(manager: Any, captures: Any) -> None:
             log.exception("experiment engine / capture buffer failed to stop")
 
 
+def limit_blas_threads(threads: int) -> None:
+    """Cap the BLAS/LAPACK thread pools of the whole process (threadpoolctl; numpy may already be loaded).
+
+    The guard's eigenvalues and the discretisation's matrix exponentials are small; OpenBLAS's
+    worker threads spin for a while after every call, on the two cores the loop needs
+    (benchmarks/loop_under_load.py: 1.4 cores busy under the REST load with the default pool,
+    0.5 with one thread).
+    """
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=threads, user_api="blas")
+
+
 def make_lifespan(settings: Settings, backend_factory: BackendFactory | None = None) -> Callable[[FastAPI], Any]:
     """The app's lifespan: open backend → start runner → start view; reverse on shutdown."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        limit_blas_threads(settings.blas_threads)
         backend = (backend_factory or open_backend_from_settings)(settings)
         runner = build_runner(settings, backend)
+        if settings.gc_freeze:
+            # The startup heap (imports, app, backend) lives as long as the server: take it out
+            # of the collector's generations so a full collection, which stops every thread
+            # (the loop too), walks only what was allocated since. Collected first so no
+            # garbage is frozen; done before the loop starts so the collection stalls nothing.
+            runner.gc_pauses.freeze(collect_first=True)
         runner.start()
         app.state.runner = runner
         experiments, captures = start_experiments(runner, settings)
         app.state.experiments, app.state.captures = experiments, captures
         view = start_view(runner, settings)
         app.state.view = view
+        if settings.gc_freeze:
+            runner.gc_pauses.freeze(collect_first=False)  # and what the view and experiments allocated (no collection: the loop runs)
         try:
             yield
         finally:

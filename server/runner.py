@@ -66,7 +66,7 @@ from dataclasses import dataclass, replace
 from enum import Enum
 from typing import Any, Callable
 
-from controller.analysis import PoleReport, stability
+from controller.analysis import PoleReport, closed_loop, pole_report
 from controller.assist import AssistConfig, AssistMode, PreparedConfig
 from controller.limiter import LimiterConfig
 from controller.loop import Event, EventLog, LoopCore, SafeCause, TickInputs
@@ -75,6 +75,7 @@ from controller.qfilter import QVariant
 from controller.telemetry import TelemetryRing
 from controller.timing import LoopTiming
 from hwio.base import BikeIO
+from server.gcstats import GcPauses
 
 SPIN_S = 200e-6
 """Spin (busy-wait) for the last part of each period, s."""
@@ -118,6 +119,12 @@ TARGET_RANGES: dict[str, tuple[float, float]] = {
     "target_damping_nms_per_rad": (0.0, 5.0),
 }
 """Accepted ranges of the target handlebar (kg·m², N·m·s/rad)."""
+
+
+def discrete_stability(config: AssistConfig) -> PoleReport:
+    """The guard: poles of the discrete closed loop as run (the continuous design loop is not needed here,
+    and computing it too would double the request thread's time holding the interpreter)."""
+    return pole_report(closed_loop(config, discrete=True))
 
 
 def pole_detail(report: PoleReport, sample_hz: float | None) -> dict[str, Any]:
@@ -268,6 +275,11 @@ class _Reset:
 
 
 @dataclass(frozen=True)
+class _TimingReset:
+    """Start the timing statistics afresh (applied on the loop thread, which records them)."""
+
+
+@dataclass(frozen=True)
 class _SafetySnapshot:
     safe_state: bool
     cause: str | None
@@ -292,6 +304,8 @@ class LoopRunner:
         start_in_safe_state: latch the safe state before the first tick (needs reset()).
         rt_priority: SCHED_FIFO priority (1…99) for the loop thread, None = normal scheduling.
             Needs CAP_SYS_NICE; if refused, an event says so and the loop runs normally.
+        spin_s: busy-wait this long before each deadline instead of sleeping, s (0…10 ms).
+        gil_switch_s: sys.setswitchinterval while running, s (at most the interpreter's current one).
     """
 
     def __init__(
@@ -307,9 +321,17 @@ class LoopRunner:
         telemetry_capacity: int = 20_000,
         start_in_safe_state: bool = False,
         rt_priority: int | None = None,
+        spin_s: float = SPIN_S,
+        gil_switch_s: float = GIL_SWITCH_INTERVAL_S,
     ) -> None:
         self.backend = backend
         self.rt_priority = rt_priority
+        if not (math.isfinite(spin_s) and 0.0 <= spin_s <= 0.01):
+            raise ValueError(f"spin_s must be within 0…10 ms, got {spin_s!r}")
+        self.spin_s = float(spin_s)
+        if not (math.isfinite(gil_switch_s) and 1e-5 <= gil_switch_s <= 5e-3):
+            raise ValueError(f"gil_switch_s must be within 10 µs…5 ms, got {gil_switch_s!r}")
+        self.gil_switch_s = float(gil_switch_s)
         self.backend_name = backend_name or getattr(backend, "name", type(backend).__name__)
         self.free_run = bool(free_run and backend.paced_by_simulation)
         self.period_s = 1.0 / config.sample_hz
@@ -317,6 +339,7 @@ class LoopRunner:
         self.telemetry = TelemetryRing(telemetry_capacity)
         self.events = EventLog()
         self.timing = LoopTiming(None if self.free_run else self.period_s, window_s=10.0, ring_ticks=16384)
+        self.gc_pauses = GcPauses()
         self._core = LoopCore(
             config,
             limits,
@@ -325,7 +348,7 @@ class LoopRunner:
             heartbeat_timeout_s=heartbeat_timeout_s,
             events=self.events,
         )
-        initial = stability(config)["discrete"]
+        initial = discrete_stability(config)
         if start_in_safe_state:
             self._core.estop("started in the safe state")
         elif not initial.stable:
@@ -375,8 +398,9 @@ class LoopRunner:
         if self.running:
             return
         self._stop.clear()
+        self.gc_pauses.install()
         self._prev_switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._prev_switch_interval, GIL_SWITCH_INTERVAL_S))
+        sys.setswitchinterval(min(self._prev_switch_interval, self.gil_switch_s))
         self._notifier = threading.Thread(target=self._notify_loop, name="powersteer-notify", daemon=True)
         self._notifier.start()
         self._thread = threading.Thread(target=self._run, name="powersteer-loop", daemon=True)
@@ -402,13 +426,17 @@ class LoopRunner:
                 self._notifier.join(1.0)
             if self._prev_switch_interval is not None:
                 sys.setswitchinterval(self._prev_switch_interval)
+            self.gc_pauses.uninstall()
 
     # --- the loop thread --------------------------------------------------------------
 
     def _wait_until(self, deadline: float) -> None:
+        # Sleep most of the wait (yielding the GIL and the core), then spin: waking from a
+        # sleep is late by the kernel's timer slack plus a wait for the GIL; the spin absorbs it.
         remaining = deadline - time.perf_counter()
-        if remaining > SPIN_S:
-            time.sleep(remaining - SPIN_S)
+        spin = self.spin_s
+        if remaining > spin:
+            time.sleep(remaining - spin)
         while time.perf_counter() < deadline:
             pass
 
@@ -442,6 +470,10 @@ class LoopRunner:
             return None
         if isinstance(item, _Reset):
             core.request_reset(item.who)
+            return None
+        if isinstance(item, _TimingReset):
+            self.timing.reset()
+            self.gc_pauses.reset()
             return None
         raise TypeError(f"unknown change {item!r}")
 
@@ -645,6 +677,9 @@ class LoopRunner:
             "running": self.running,
             "free_run": self.free_run,
             "rt_priority": self.rt_priority,
+            "spin_s": self.spin_s,
+            "gil_switch_s": sys.getswitchinterval(),
+            "gc": self.gc_pauses.snapshot(),
             "sample_hz": 1.0 / self.period_s,
             "uptime_s": (time.monotonic() - self._started_mono) if self._started_mono else 0.0,
             "ticks": self.timing.ticks,
@@ -707,7 +742,7 @@ class LoopRunner:
             controller_changed = new_cfg != self._target_config
             forced_now = False
             if controller_changed:
-                report = stability(new_cfg)["discrete"]
+                report = discrete_stability(new_cfg)
                 stable = report.stable
                 if not report.stable and not force:
                     least = pole_detail(report, new_cfg.sample_hz)
@@ -781,6 +816,15 @@ class LoopRunner:
             self._safety_snap = self._make_safety_snapshot()
         self._wait_ticks(2)
         return self.safety_snapshot()
+
+    def reset_timing(self) -> dict[str, Any]:
+        """Start the loop timing statistics afresh (at the next tick boundary); the status after it."""
+        if self.running:
+            self._submit(_TimingReset())
+        else:
+            self.timing.reset()
+        self._wait_ticks(1)
+        return self.status_snapshot()
 
     def heartbeat(self) -> None:
         """A client is alive (see heartbeat_timeout_s)."""

@@ -41,11 +41,16 @@ ARROW_MAX_M = 0.45
 """Longest arrow drawn, m (larger torques are clamped; the GUI shows the number)."""
 ARROW_MIN_M = 0.002
 """Arrows shorter than this are drawn at this length (a zero-length arrow is degenerate), m."""
+ARROW_STEP_M = 0.001
+"""Arrow lengths are rounded to this step, m (0.0125 N·m; invisible): an arrow whose rounded
+length did not change is not re-sent (viser skips an unchanged `points` array)."""
 TODDLER_REFERENCE_KG = 10.0
 """Mass the toddler model is drawn at scale 1 for, kg (the paper's 10 kg load)."""
 
 SHADOWS = False
-"""Cast/receive shadows: off — they cost a weak client (phone, software WebGL) most of its frame time."""
+"""Cast/receive shadows: off — they cost a weak client (phone, software WebGL) most of its frame time.
+Also applied to viser's default lights, whose shadow maps are rendered on every frame otherwise
+(even with no object casting a shadow)."""
 
 RIDER_COLOUR = (40, 110, 230)
 ASSIST_COLOUR = (245, 140, 20)
@@ -71,7 +76,7 @@ def _grip_arrow(y_m: float, torque_nm: float, sign: float, z_m: float) -> np.nda
     x with sign −sign(y·τ); `sign` flips the convention for the opposite grip.
     """
     length = min(ARROW_MAX_M, abs(torque_nm) * ARROW_M_PER_NM) if math.isfinite(torque_nm) else 0.0
-    length = max(length, ARROW_MIN_M)
+    length = max(round(length / ARROW_STEP_M) * ARROW_STEP_M, ARROW_MIN_M)
     direction = -math.copysign(1.0, y_m * torque_nm if torque_nm != 0 else y_m) * sign
     start = np.array([-0.08, y_m, z_m])
     end = start + np.array([direction * length, 0.0, 0.0])
@@ -104,6 +109,7 @@ class BikeScene:
         s = server.scene
         self._server = server
         s.set_up_direction("+z")
+        s.configure_default_lights(enabled=True, cast_shadow=SHADOWS)
         s.add_grid("/ground", width=3.0, height=3.0, cell_size=0.25, position=(0.0, 0.0, 0.0))
         self._bike = s.add_frame("/bike", show_axes=False)
         grey = (90, 90, 100)

@@ -5,16 +5,18 @@ host as the REST server) and one display thread. The display thread — never th
 thread — wakes at `TICK_HZ` and
 
 * every tick at `SCENE_HZ`: moves the scene to the newest telemetry row and updates the
-  numeric readouts (one `server.atomic()` batch);
+  numeric readouts (one `server.atomic()` batch, then `server.flush()`);
 * at `CHART_HZ`: folds the telemetry rows written since the last frame into the min/max
   strips (`web.charts.MinMaxStrip`, O(new rows)) and pushes the decimated window to the
-  uPlot charts (only when new rows arrived, so a stopped loop costs no traffic);
+  uPlot charts as float32 (only when new rows arrived, so a stopped loop costs no traffic);
 * polls `runner.config_snapshot()` / `sim_snapshot()` at display rate so a REST change shows
   in every client's panel, and `status_snapshot()` at `STATUS_HZ`.
 
-Traffic per client is bounded by construction: three charts × (x + ≤ 3 series) × 2 ×
-`n_buckets` float64 values at CHART_HZ, plus a few hundred bytes of scene/readout updates at
-SCENE_HZ; viser coalesces superseded updates of the same property for a slow client.
+Traffic per client is bounded by construction and dominated by the charts: viser sends
+numpy arrays raw (uncompressed) after the zstd-compressed msgpack, so each chart update is
+(x + series) × 2·`n_buckets` × 4 bytes — 8 arrays × 400 points × 4 B = 12.8 kB per frame
+for the three charts, 128 kB/s at 10 Hz — plus ≈ 15 kB/s of scene/readout updates at
+SCENE_HZ. viser coalesces superseded updates of the same property for a slow client.
 """
 
 from __future__ import annotations
@@ -40,8 +42,13 @@ TICK_HZ = 60.0
 """Wake-up rate of the display thread, Hz."""
 SCENE_HZ = 30.0
 """Scene and readout update rate, Hz."""
-CHART_HZ = 20.0
-"""Strip-chart update rate, Hz."""
+CHART_HZ = 10.0
+"""Strip-chart update rate, Hz: a 10 s window over ≈ 300 px moves 3 px per update. The
+charts are ≈ 90 % of the bytes (see the module docstring), so this rate sets the traffic;
+the scene and the readouts stay at SCENE_HZ, which sets the sample-to-screen lag."""
+CHART_DTYPE = np.float32
+"""Wire dtype of the chart arrays (viser's own `data` setter would send float64: 2× the
+bytes for digits no chart of a few hundred pixels can show)."""
 STATUS_HZ = 4.0
 """Status poll rate, Hz."""
 DEFAULT_WINDOW_S = 10.0
@@ -69,6 +76,27 @@ CHARTS: tuple[tuple[str, tuple[tuple[str, str, str, float], ...]], ...] = (
         ),
     ),
 )
+
+
+def set_chart_data(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) -> None:
+    """Replace the data of a uPlot chart, sent as `CHART_DTYPE` arrays.
+
+    `GuiUplotHandle.data = …` casts every array to float64 (the `GuiUplotProps.data` type
+    hint), and viser ships arrays raw, so that doubles the chart bytes on the wire. The viser
+    client decodes each binary buffer by its dtype (`Float32Array` for ``<f4``) and uPlot
+    draws typed arrays, so this stores the float32 tuple and queues the same
+    `GuiUpdateMessage` the property setter would (viser 1.1's `_impl.props` /
+    `_queue_update`). Without those hooks (another viser) it falls back to the property.
+    The arrays are fresh copies: the queued message must not alias a buffer reused later.
+    """
+    arrays = tuple(np.array(a, dtype=CHART_DTYPE) for a in data)
+    impl = getattr(chart, "_impl", None)
+    queue = getattr(chart, "_queue_update", None)
+    if impl is None or queue is None or getattr(impl, "removed", True) or not hasattr(impl, "props"):
+        chart.data = arrays
+        return
+    impl.props.data = arrays
+    queue("data", arrays)
 
 
 def _fmt(value: float, digits: int = 3) -> str:
@@ -216,12 +244,16 @@ class LiveView:
         while not self._stop.is_set():
             now = time.perf_counter()
             try:
+                # flush(): send the batch now instead of after viser's 1/60 s window
+                # (that window would add up to 17 ms to the sample-to-screen lag).
                 if now - last["scene"] >= 1.0 / SCENE_HZ - 1e-3:
                     last["scene"] = now
-                    self._scene_frame()
+                    if self._scene_frame():
+                        self.server.flush()
                 if now - last["chart"] >= 1.0 / CHART_HZ - 1e-3:
                     last["chart"] = now
-                    self._chart_frame()
+                    if self._chart_frame():
+                        self.server.flush()
                 if now - last["status"] >= 1.0 / STATUS_HZ - 1e-3:
                     last["status"] = now
                     self._status_frame()
@@ -234,7 +266,8 @@ class LiveView:
                 delay = 0.0
             self._stop.wait(delay)
 
-    def _scene_frame(self) -> None:
+    def _scene_frame(self) -> bool:
+        """Scene and readouts to the newest row; True when something was queued."""
         row = self._ring.latest()
         config = self.runner.config_snapshot()
         sim = self.runner.sim_snapshot()
@@ -243,7 +276,7 @@ class LiveView:
         for c in clients:
             c.refresh(config, sim)
         if row is None:
-            return
+            return False
         rider = row["rider_torque_nm"] if math.isfinite(row["rider_torque_nm"]) else row["rider_torque_est_nm"]
         with self.server.atomic():
             self.scene.set_load(float(sim["mass_kg"]) if sim and isinstance(sim.get("mass_kg"), (int, float)) else None)
@@ -265,8 +298,10 @@ class LiveView:
             r["roll"].value = _fmt(math.degrees(row["roll_rad"]), 2)
         self.last_sample_t_s = row["t_s"]
         self.frames += 1
+        return True
 
-    def _chart_frame(self) -> None:
+    def _chart_frame(self) -> bool:
+        """New rows into the strips and, unless paused, the windows to the charts; True when sent."""
         requested = self._window_request
         if requested != self._window_s:
             self._reset_strips(requested)
@@ -278,19 +313,20 @@ class LiveView:
             self._next_index = 0
         block = self._ring.since(self._next_index)
         if block is None:
-            return
+            return False
         self._push(block.data)
         self._next_index = block.first_index + len(block)
         if self.pause.value:
-            return
+            return False
         t_now = float(block.data["t_s"][-1])
         with self.server.atomic():
             for chart, strip in zip(self.charts, self._strips):
                 t, v = strip.points()
                 if len(t) < 2:
                     continue
-                chart.data = (t - t_now, *[for_display(v[:, i]) for i in range(v.shape[1])])
+                set_chart_data(chart, (t - t_now, *[for_display(v[:, i]) for i in range(v.shape[1])]))
         self.chart_frames += 1
+        return True
 
     def _status_frame(self) -> None:
         status = self.runner.status_snapshot()

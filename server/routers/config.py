@@ -13,7 +13,7 @@ router = APIRouter(prefix="/api/config", tags=["config"])
 
 
 @router.get("", response_model=ConfigOut, summary="Current configuration")
-def get_config(runner: RunnerDep) -> dict[str, Any]:
+async def get_config(runner: RunnerDep) -> dict[str, Any]:
     return runner.config_snapshot()
 
 

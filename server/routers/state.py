@@ -13,5 +13,5 @@ router = APIRouter(prefix="/api/state", tags=["state"])
 
 
 @router.get("", response_model=StateOut, summary="Latest sample (angles rad, torques N·m)")
-def get_state(runner: RunnerDep) -> dict[str, Any]:
+async def get_state(runner: RunnerDep) -> dict[str, Any]:
     return runner.state_snapshot()

@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Response
 
-from server.deps import RunnerDep
+from server.deps import RunnerDep, WriteAuth
 from server.schemas import HealthOut, StatusOut
 
 router = APIRouter(tags=["status"])
@@ -16,8 +16,20 @@ STALL_S = 1.0
 
 
 @router.get("/api/status", response_model=StatusOut, summary="Loop, safety and backend status")
-def get_status(runner: RunnerDep) -> dict[str, Any]:
+async def get_status(runner: RunnerDep) -> dict[str, Any]:
     return runner.status_snapshot()
+
+
+@router.post(
+    "/api/status/timing/reset",
+    response_model=StatusOut,
+    dependencies=[WriteAuth],
+    summary="Start the loop timing statistics afresh",
+    description="Clears the since-start timing (period, lateness, compute, overrun counts) at the next tick "
+    "boundary, e.g. before a measurement; nothing else changes. Returns the status after it.",
+)
+def reset_timing(runner: RunnerDep) -> dict[str, Any]:
+    return runner.reset_timing()
 
 
 @router.get(
@@ -28,7 +40,7 @@ def get_status(runner: RunnerDep) -> dict[str, Any]:
     f"stopped or not ticked for {STALL_S} s.",
     responses={503: {"model": HealthOut}},
 )
-def healthz(runner: RunnerDep, response: Response) -> dict[str, Any]:
+async def healthz(runner: RunnerDep, response: Response) -> dict[str, Any]:
     safety = runner.safety_snapshot()
     running = runner.running
     since = runner.since_last_tick_s()

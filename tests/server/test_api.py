@@ -258,8 +258,13 @@ def test_status_body(sim_server: LiveServer) -> None:
     t = s["timing"]
     for scope in ("since_start", "recent"):
         for q in ("period_s", "lateness_s", "compute_s"):
-            assert set(t[scope][q]) == {"mean", "p50", "p99", "max"}
+            assert set(t[scope][q]) == {"mean", "p50", "p99", "p999", "max"}
+            d = t[scope][q]
+            assert d["p50"] <= d["p99"] <= d["p999"] <= d["max"] * 1.01  # histogram bins: ~1 % resolution
     assert t["recent"]["period_s"]["p50"] == pytest.approx(1e-3, rel=0.2)
+    assert 0 <= t["late_ticks"] <= t["ticks"] and t["first_tick_s"] <= t["last_tick_s"]
+    # the startup heap was frozen out of the collector (settings.gc_freeze, on by default)
+    assert s["gc"]["frozen_objects"] > 10_000 and s["gc"]["enabled"] is True
     assert "overruns" in s and "fault_counts" in s and "backend_counters" in s
     assert s["heartbeat"]["required"] is False
 
@@ -353,3 +358,31 @@ def test_target_handlebar_is_the_assist_level(sim_server: LiveServer) -> None:
                 {"target_inertia_kgm2": "heavy"}):
         assert c.patch("/api/config", json=bad).status_code == 422, bad
     assert c.get("/api/config").json()["target_inertia_kgm2"] == TABLE_I_IDEAL.inertia_kgm2
+
+
+def test_timing_reset_starts_statistics_afresh(sim_server: LiveServer) -> None:
+    c = sim_server.client
+    _wait_ticks(sim_server, 200)
+    before = c.get("/api/status").json()
+    config_before = c.get("/api/config").json()
+    r = c.post("/api/status/timing/reset")
+    assert r.status_code == 200
+    after = r.json()
+    # afresh: fewer ticks than before, counted from a first tick after the reset request
+    assert after["timing"]["ticks"] < before["timing"]["ticks"]
+    assert after["timing"]["first_tick_s"] > before["timing"]["last_tick_s"]
+    assert after["timing"]["overruns"] <= before["timing"]["overruns"]
+    # nothing else changed: the loop keeps ticking with the same configuration and safety state
+    assert c.get("/api/config").json() == config_before
+    assert after["safety"]["safe_state"] == before["safety"]["safe_state"]
+    _wait_ticks(sim_server, 50)
+    assert c.get("/api/status").json()["timing"]["ticks"] > after["timing"]["ticks"]
+
+
+def test_blas_pools_are_capped_while_serving(sim_server: LiveServer) -> None:
+    from threadpoolctl import threadpool_info
+
+    blas = [pool for pool in threadpool_info() if pool["user_api"] == "blas"]
+    assert blas, "numpy's BLAS should be visible to threadpoolctl"
+    # settings.blas_threads defaults to 1: small matrices, no spinning worker threads on the loop's cores
+    assert all(pool["num_threads"] == 1 for pool in blas)

@@ -203,3 +203,48 @@ def test_watchdog_on_a_hardware_backend_stall() -> None:
         assert any(e["kind"] == "safe_state_entered" and e["cause"] == "watchdog" and e["t"] >= t0 for e in events)
     finally:
         runner.stop()
+
+
+@pytest.mark.parametrize("knob, value", [("spin_s", -1e-6), ("spin_s", 0.02), ("spin_s", float("nan")),
+                                         ("gil_switch_s", 1e-6), ("gil_switch_s", 0.01)])
+def test_timing_knobs_out_of_range_are_refused(knob: str, value: float) -> None:
+    with pytest.raises(ValueError, match=knob):
+        LoopRunner(FakeBike(), AssistConfig(), LimiterConfig(), **{knob: value})
+
+
+def test_timing_knobs_take_effect_and_switch_interval_is_restored() -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    runner = LoopRunner(FakeBike(), AssistConfig(), LimiterConfig(), watchdog_s=None, spin_s=0.0, gil_switch_s=5e-5)
+    runner.start()
+    try:
+        _run_ticks(runner, 50)
+        status = runner.status_snapshot()
+        assert status["spin_s"] == 0.0 and status["gil_switch_s"] == pytest.approx(5e-5)
+        assert sys.getswitchinterval() == pytest.approx(5e-5)
+        gc_stats = status["gc"]
+        assert [set(g) for g in gc_stats["generations"]] == [{"count", "total_s", "max_s", "slow"}] * 3
+    finally:
+        runner.stop()
+    assert sys.getswitchinterval() == pytest.approx(before)
+
+
+def test_gc_pauses_are_timed_per_generation() -> None:
+    import gc
+
+    from server.gcstats import GcPauses
+
+    pauses = GcPauses().install()
+    try:
+        gc.collect(0)
+        gc.collect(2)
+        snap = pauses.snapshot()
+    finally:
+        pauses.uninstall()
+    gens = snap["generations"]
+    assert gens[0]["count"] >= 1 and gens[2]["count"] >= 1
+    assert all(g["max_s"] <= g["total_s"] for g in gens)
+    assert gens[2]["max_s"] > 0.0
+    gc.collect(2)  # after uninstall nothing more is counted
+    assert pauses.snapshot()["generations"][2]["count"] == gens[2]["count"]

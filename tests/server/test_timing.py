@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from controller.timing import LoopTiming
@@ -32,3 +33,26 @@ def test_empty_summary() -> None:
     assert s["ticks"] == 0
     assert s["recent"]["period_s"]["p50"] is None
     assert s["since_start"]["period_s"]["p50"] is None
+
+
+def test_tail_quantiles_late_ticks_and_reset() -> None:
+    timing = LoopTiming(period_s=1e-3, window_s=10.0, ring_ticks=20_000)
+    rng = np.random.default_rng(0)
+    late = rng.exponential(2e-5, 10_000)
+    late[::1000] = 2.5e-3  # ten ticks that start more than a period late
+    for i, value in enumerate(late):
+        timing.record(i * 1e-3, 1e-3, lateness_s=float(value), compute_s=5e-5, missed=0)
+    s = timing.summary(now_s=10.0)
+    assert s["late_ticks"] == 10
+    assert (s["first_tick_s"], s["last_tick_s"]) == (0.0, pytest.approx(9.999))
+    for scope in ("since_start", "recent"):
+        d = s[scope]["lateness_s"]
+        exact = np.percentile(late, 99.9)
+        assert d["p99"] <= d["p999"] <= d["max"]
+        assert d["p999"] == pytest.approx(exact, rel=0.02)
+    timing.reset()
+    empty = timing.summary(now_s=10.0)
+    assert empty["ticks"] == empty["late_ticks"] == empty["overruns"] == 0
+    assert empty["first_tick_s"] is None and empty["since_start"]["lateness_s"]["p999"] is None
+    timing.record(11.0, None, 1e-5, 5e-5, 0)
+    assert timing.summary(now_s=11.0)["first_tick_s"] == 11.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Iterator
 
+import numpy as np
 import pytest
 
 from tests.web.conftest import free_port
@@ -39,6 +40,8 @@ def test_frames_flow_and_window_changes(view: LiveView) -> None:
         time.sleep(0.05)
     x = view.charts[0].data[0]
     assert x[-1] == pytest.approx(0.0, abs=0.05) and x[0] >= -4.1
+    # Sent as float32 (web.view.set_chart_data), not as viser's default float64.
+    assert all(a.dtype == np.float32 and len(a) == len(x) for chart in view.charts for a in chart.data)
 
 
 def test_safe_state_and_cause_reach_status_text(view: LiveView) -> None:
