@@ -5,7 +5,8 @@
 
 Per variant: `powersteer serve` (simulated bike, paced at 1 kHz) in its own process on loopback
 ports, as deployed. This process connects `--view-clients` websocket clients to the live view
-(they receive and decode nothing, as a browser's network stack would only read), lets the
+(each announces its camera, as a browser does — viser counts a client, and the view builds its
+per-client controls, only then — and then only reads), lets the
 server settle, starts the loop's timing statistics afresh (POST /api/status/timing/reset),
 then sends `--rate` requests/s on an open-loop schedule — in every 5: GET /api/state,
 GET /api/status, GET /api/state, GET /api/status, PATCH /api/config (a new ω_c within 6…10 Hz each time,
@@ -171,7 +172,10 @@ async def _view_client(url: str, stop: asyncio.Event, counts: list[int]) -> None
     import viser
     import websockets
 
+    from tests.web.conftest import viser_camera_message
+
     async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None) as ws:  # type: ignore[list-item]
+        await ws.send(viser_camera_message())  # as a browser does: only then viser counts the client (and builds its controls)
         while not stop.is_set():
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=0.2)

@@ -49,7 +49,7 @@ import websockets  # noqa: E402
 import zstandard  # noqa: E402
 
 from benchmarks.common import Bar, finish, now_utc, parser  # noqa: E402
-from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer  # noqa: E402
+from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer, viser_camera_message  # noqa: E402
 
 BYTES_PER_CLIENT_LIMIT = 200_000.0
 """Bar: websocket bytes/s per connected view client with two clients, B/s."""
@@ -166,6 +166,7 @@ async def _client(
     async with httpx.AsyncClient(timeout=10.0) as http, websockets.connect(
         url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None  # type: ignore[list-item]
     ) as ws:
+        await ws.send(viser_camera_message())  # as a browser does: only then viser counts the client
         t_end_settle = time.perf_counter() + settle_s
         while time.perf_counter() < t_end_settle:
             try:

@@ -246,15 +246,20 @@ class LiveView:
             try:
                 # flush(): send the batch now instead of after viser's 1/60 s window
                 # (that window would add up to 17 ms to the sample-to-screen lag).
-                if now - last["scene"] >= 1.0 / SCENE_HZ - 1e-3:
+                # With nobody watching only the strips are kept current (so a client that
+                # connects sees the whole window at once): building and serialising frames for
+                # no one cost the loop thread ~1 % of its deadlines through the interpreter
+                # lock (benchmarks/loop_under_load.py, idle server: 190 vs 23 overruns in 20 s).
+                watched = bool(self.server.get_clients())  # connected, whether or not its controls are built yet
+                if watched and now - last["scene"] >= 1.0 / SCENE_HZ - 1e-3:
                     last["scene"] = now
                     if self._scene_frame():
                         self.server.flush()
                 if now - last["chart"] >= 1.0 / CHART_HZ - 1e-3:
                     last["chart"] = now
-                    if self._chart_frame():
+                    if self._chart_frame(send=watched):
                         self.server.flush()
-                if now - last["status"] >= 1.0 / STATUS_HZ - 1e-3:
+                if watched and now - last["status"] >= 1.0 / STATUS_HZ - 1e-3:
                     last["status"] = now
                     self._status_frame()
             except Exception:  # noqa: BLE001 - the view must never die of one bad frame
@@ -300,8 +305,8 @@ class LiveView:
         self.frames += 1
         return True
 
-    def _chart_frame(self) -> bool:
-        """New rows into the strips and, unless paused, the windows to the charts; True when sent."""
+    def _chart_frame(self, send: bool = True) -> bool:
+        """New rows into the strips and, if `send` and not paused, the windows to the charts; True when sent."""
         requested = self._window_request
         if requested != self._window_s:
             self._reset_strips(requested)
@@ -316,7 +321,7 @@ class LiveView:
             return False
         self._push(block.data)
         self._next_index = block.first_index + len(block)
-        if self.pause.value:
+        if self.pause.value or not send:
             return False
         t_now = float(block.data["t_s"][-1])
         with self.server.atomic():

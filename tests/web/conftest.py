@@ -172,3 +172,19 @@ def page(browser: Any) -> Iterator[Any]:
 def screenshots() -> Path:
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     return SCREENSHOTS
+
+
+def viser_camera_message() -> bytes:
+    """What a browser sends first on the view's websocket: its camera.
+
+    viser counts a client as connected (get_clients, on_client_connect, per-client controls) only
+    after this message, so a raw websocket client that stands for a browser tab must send it.
+    """
+    import msgspec
+    from viser._messages import ViewerCameraMessage
+
+    message = ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(1.6, 1.3, 1.2), fov=1.0, near=0.01, far=100.0,
+        image_height=900, image_width=1280, look_at=(0.0, 0.0, 0.55), up_direction=(0.0, 0.0, 1.0),
+    )
+    return msgspec.msgpack.encode(message.as_serializable_dict())

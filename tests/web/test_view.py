@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import LiveServer
+from tests.web.conftest import LiveServer, viser_camera_message
 
 
 def field(page: Any, label: str) -> Any:
@@ -101,6 +101,7 @@ def test_view_traffic_per_client_is_bounded(live_server: LiveServer) -> None:
             max_size=None,
             compression=None,
         ) as ws:
+            await ws.send(viser_camera_message())  # a browser's first message; the view sends nothing to no one
             settle = time.perf_counter() + 1.0
             while time.perf_counter() < settle:  # initial scene/GUI burst
                 try:

@@ -2,24 +2,83 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Iterator
 
 import numpy as np
 import pytest
 
-from tests.web.conftest import free_port
+from tests.web.conftest import free_port, viser_camera_message
 from tests.web.fake_runner import FakeRunner
 from web.view import LiveView
 
 
+class ViewClient:
+    """A raw websocket client of the view (what a browser tab is to the server), reading in a thread."""
+
+    def __init__(self, port: int) -> None:
+        import viser
+        from websockets.sync.client import connect
+
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None)  # type: ignore[list-item]
+        self.ws.send(viser_camera_message())  # as a browser does; until then viser does not count the client
+        self.frames = 0
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for _ in self.ws:
+                self.frames += 1
+        except Exception:  # noqa: BLE001 - closed by close()
+            pass
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(2.0)
+
+
+def _wait_connected(view: LiveView, n: int = 1, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while len(view.server.get_clients()) < n and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert len(view.server.get_clients()) >= n, "the view did not see the client"
+
+
 @pytest.fixture()
-def view() -> Iterator[LiveView]:
+def unwatched_view() -> Iterator[LiveView]:
     runner = FakeRunner()
     v = LiveView(runner, host="127.0.0.1", port=free_port(), token_required=True, token_ok=lambda t: t == "s3cret")
     yield v
     v.stop()
     runner.stop()
+
+
+@pytest.fixture()
+def view(unwatched_view: LiveView) -> Iterator[LiveView]:
+    client = ViewClient(unwatched_view.server.get_port())
+    _wait_connected(unwatched_view)
+    yield unwatched_view
+    client.close()
+
+
+def test_nobody_watching_builds_no_frames_but_keeps_the_strips(unwatched_view: LiveView) -> None:
+    view = unwatched_view
+    time.sleep(0.6)  # ~18 scene periods, 6 chart periods
+    assert view.frames == 0 and view.chart_frames == 0
+    assert sum(len(strip.points()[0]) for strip in view._strips) > 0  # rows folded all the same
+    client = ViewClient(view.server.get_port())
+    try:
+        _wait_connected(view)
+        deadline = time.monotonic() + 5.0
+        while (view.frames < 3 or view.chart_frames < 2 or client.frames < 3) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert view.frames >= 3 and view.chart_frames >= 2 and client.frames >= 3
+        # the first chart sent already covers the time before the client came
+        assert view.charts[0].data[0][0] < -0.4
+    finally:
+        client.close()
 
 
 def test_frames_flow_and_window_changes(view: LiveView) -> None:
