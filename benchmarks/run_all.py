@@ -47,7 +47,7 @@ def main() -> int:
             continue
         result = json.loads(out.read_text())
         for bar in result["bars"]:
-            verdict = {True: "met", False: "NOT MET", None: "n/a"}[bar["met"]]
+            verdict = "not judged" if result["smoke"] else {True: "met", False: "NOT MET", None: "n/a"}[bar["met"]]
             measured = "—" if bar["measured"] is None else f"{bar['measured']:.4g}"
             rows.append(f"{name:20s} {bar['name']:58s} {measured:>10s} {bar['op']} {bar['limit']:g} {bar['unit']:5s} {verdict}")
         print(f"  ({time.monotonic() - t0:.0f} s)", flush=True)
