@@ -187,6 +187,8 @@ class AssistController:
         self._theta_blocks = [(n, b) for n, b in self._blocks.items() if BLOCK_INPUT[n] == _THETA]
         self._torque_blocks = [(n, b) for n, b in self._blocks.items() if BLOCK_INPUT[n] == _TORQUE]
         # Per-tick plan (see _plan_law): bound methods and (slot, weight) pairs instead of dicts by name.
+        if (len(self._theta_blocks), len(self._torque_blocks)) != (3, 2):  # compute() unpacks exactly these
+            raise AssertionError(f"expected 3 angle-fed and 2 torque-fed blocks, got {list(self._blocks)}")
         self._theta_steps = tuple(b.step for _, b in self._theta_blocks)
         self._torque_outputs = tuple(b.output for _, b in self._torque_blocks)
         self._torque_updates = tuple(b.update for _, b in self._torque_blocks)
