@@ -113,17 +113,13 @@ class GroundParams:
         lever = self.normal_force_n(load_mass_kg) * self.trail_m + load_mass_kg * GRAVITY_M_S2 * self.load_lever_m
         return lever * math.sin(roll_rad)
 
-    def balance_roll_rad(self, handlebar_rad: float) -> float:
-        """φ_static + φ_bal: the lean the rider steers towards at this handlebar angle, rad.
-
-        (`hwio.sim.SimBike._advance` inlines this expression for speed: change both together.)
-        """
-        steer = handlebar_rad * math.cos(math.radians(self.steering_axis_tilt_deg))
-        return self.static_roll_rad + math.atan(self.speed_m_s**2 * steer / (GRAVITY_M_S2 * self.wheelbase_m))
-
 
 class TyreScrub:
-    """The elasto-plastic contact patch: one state, the tyre twist δ (rad)."""
+    """The elasto-plastic contact patch: one state, the tyre twist δ (rad).
+
+    `hwio.sim.SimBike._advance` integrates δ (it follows ω_H, held at ±max_twist_rad, where the
+    patch slides); this holds the state and its limits.
+    """
 
     def __init__(self, stiffness_nm_per_rad: float, limit_nm: float) -> None:
         self.twist_rad = 0.0
@@ -134,17 +130,6 @@ class TyreScrub:
         self.stiffness = stiffness_nm_per_rad
         self.max_twist_rad = limit_nm / stiffness_nm_per_rad
         self.twist_rad = min(max(self.twist_rad, -self.max_twist_rad), self.max_twist_rad)
-
-    def advance(self, handlebar_rate_rad_s: float, dt_s: float) -> float:
-        """Move the patch with the handlebar for dt_s and return the scrub torque k_t·δ, N·m.
-
-        (`hwio.sim.SimBike._advance` inlines this on local variables for speed: change both together.)
-        """
-        twist = self.twist_rad + handlebar_rate_rad_s * dt_s
-        limit = self.max_twist_rad
-        twist = limit if twist > limit else (-limit if twist < -limit else twist)
-        self.twist_rad = twist
-        return self.stiffness * twist
 
     @property
     def torque_nm(self) -> float:

@@ -238,7 +238,8 @@ def make_profile(name: str, params: Mapping[str, Any] | None = None) -> ProfileF
 
 @dataclass(frozen=True)
 class RiderImpedance:
-    """The rider's arms as a spring–damper around the aimed angle.
+    """The rider's arms as a spring–damper around the aimed angle (the law is `Rider.torque`'s):
+    T_H = clip(K·(θ_ref − θ_H) + B·(ω_ref − ω_H), ±max_torque_nm).
 
     Attributes:
         stiffness_nm_per_rad: K, N·m/rad.
@@ -254,12 +255,6 @@ class RiderImpedance:
         _finite("stiffness_nm_per_rad", self.stiffness_nm_per_rad, 0.0, 1000.0)
         _finite("damping_nms_per_rad", self.damping_nms_per_rad, 0.0, 100.0)
         _finite("max_torque_nm", self.max_torque_nm, 0.0, 200.0)
-
-    def torque(self, theta_ref: float, omega_ref: float, theta: float, omega: float) -> float:
-        """T_H, N·m, for the aim (rad, rad/s) and the handlebar state (rad, rad/s)."""
-        t = self.stiffness_nm_per_rad * (theta_ref - theta) + self.damping_nms_per_rad * (omega_ref - omega)
-        limit = self.max_torque_nm
-        return limit if t > limit else (-limit if t < -limit else t)
 
 
 class Rider:
@@ -291,9 +286,8 @@ class Rider:
         self._fast_torque = self._make_torque_function()
 
     def _make_torque_function(self) -> Callable[[float, float, float], float]:
-        """`torque` as one closure over locals: the sim calls it every substep (10 per tick), where the
-        method → profile → `RiderImpedance.torque` chain cost a third of the substep. Same arithmetic,
-        in the same order, as `RiderImpedance.torque` (so the results are bit-identical)."""
+        """`torque` as one closure over locals: the sim calls it every substep (10 per tick), where a
+        chain of method calls (rider → profile → impedance) cost a third of the substep."""
         t0 = self.t0_s
         profile, torque_fn = self._profile, self._torque_fn
         if profile is None:

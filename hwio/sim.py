@@ -224,22 +224,6 @@ class SimTruth:
     roll_rate_rad_s: float
 
 
-def _friction_step(omega: float, force: float, inertia: float, coulomb: float, static: float, h: float) -> float:
-    """One semi-implicit velocity update of an axis with Karnopp dry friction, rad/s.
-
-    `force` is the sum of every non-friction torque on the axis, N·m. (`SimBike._advance` runs an
-    inlined copy of this, for speed: keep the two identical.)
-    """
-    if -STICK_WINDOW_RAD_S < omega < STICK_WINDOW_RAD_S:
-        if -static <= force <= static:
-            return 0.0  # stuck: friction balances the applied torque exactly
-        return omega + h * (force - (coulomb if force > 0.0 else -coulomb)) / inertia
-    new = omega + h * (force - (coulomb if omega > 0.0 else -coulomb)) / inertia
-    if (new > 0.0) != (omega > 0.0):
-        return 0.0  # friction may stop the axis but never reverse it; the next step decides stick or slip
-    return new
-
-
 class SimBike(BikeIO):
     """The simulated bike behind the seam; see the module docstring.
 
@@ -371,11 +355,17 @@ class SimBike(BikeIO):
     def _advance(self, period_s: float) -> None:
         """Integrate one period with `substeps` semi-implicit Euler steps (see the module docstring).
 
-        This is the simulator's hot loop (10 substeps per tick at 1 kHz), so `_friction_step`,
-        `TyreScrub.advance`/`torque_nm` and `GroundParams.balance_roll_rad` are inlined here on
-        local variables: the calls cost about as much as the arithmetic. The expressions are those
-        functions' own, term for term and in the same order, so the results are bit-identical;
-        change them together.
+        This is the simulator's hot loop (10 substeps per tick at 1 kHz), so the dry friction, the
+        tyre patch (`TyreScrub`'s state δ) and the balance lean are written out here on local
+        variables rather than called: the calls cost about as much as the arithmetic.
+
+        Dry friction (Karnopp), per axis, with F the sum of every non-friction torque on it: inside
+        the velocity window the axis sticks while |F| ≤ the static level (friction balances F
+        exactly), else it accelerates against the Coulomb level in the direction of F; outside the
+        window it slides against the Coulomb level, and friction may stop the axis but never
+        reverse it (the next substep decides stick or slip). The patch twist δ follows ω_H and is
+        held at ±T_scrub/k_t (the patch slides there). The balance lean the rider steers towards is
+        φ_static + atan(v²·θ_H·cos λ / (g·b)).
         """
         cfg = self._config
         n = cfg.substeps
@@ -391,7 +381,7 @@ class SimBike(BikeIO):
         kt, max_twist, twist = scrub.stiffness, scrub.max_twist_rad, scrub.twist_rad
         lean_per_sin = self._lean_per_sin_roll_nm
         ground = self._ground
-        # balance_roll_rad(θ) = static + atan(v²·(θ·cos λ) / (g·b)), with its constant factors hoisted
+        # balance lean φ_static + atan(v²·(θ·cos λ) / (g·b)), with its constant factors hoisted
         static_roll = ground.static_roll_rad
         cos_tilt = math.cos(math.radians(ground.steering_axis_tilt_deg))
         speed_sq = ground.speed_m_s**2
@@ -408,7 +398,7 @@ class SimBike(BikeIO):
             spring = k * (tm - th)
             force_h = t_h + spring - ch * wh - kt * twist + lean_per_sin * sin(roll)
             force_m = t_m - spring - cm * wm
-            # wh = _friction_step(wh, force_h, jh, fh, fh_static, h)
+            # dry friction on the handlebar, then the same law on the motor (see the docstring)
             if -window < wh < window:
                 if -fh_static <= force_h <= fh_static:
                     wh = 0.0
@@ -417,7 +407,6 @@ class SimBike(BikeIO):
             else:
                 new = wh + h * (force_h - (fh if wh > 0.0 else -fh)) / jh
                 wh = 0.0 if (new > 0.0) != (wh > 0.0) else new
-            # wm = _friction_step(wm, force_m, jm, fm, fm_static, h)
             if -window < wm < window:
                 if -fm_static <= force_m <= fm_static:
                     wm = 0.0
@@ -428,7 +417,6 @@ class SimBike(BikeIO):
                 wm = 0.0 if (new > 0.0) != (wm > 0.0) else new
             th += h * wh
             tm += h * wm
-            # scrub.advance(wh, h)
             twist = twist + wh * h
             twist = max_twist if twist > max_twist else (-max_twist if twist < -max_twist else twist)
             roll_rate = (static_roll + atan(speed_sq * (th * cos_tilt) / g_wheelbase) - roll) / tau_roll
