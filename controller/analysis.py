@@ -200,17 +200,23 @@ def pole_report(loop: ClosedLoop) -> PoleReport:
     )
 
 
+def discrete_stability(
+    config: AssistConfig, actual_plant: PlantParams | None = None, computation_delay_samples: int = 0
+) -> PoleReport:
+    """Pole report of the discrete loop as run: what the stability guard decides on (half the
+    work of `stability`, which also analyses the continuous design)."""
+    return pole_report(
+        closed_loop(config, discrete=True, actual_plant=actual_plant, computation_delay_samples=computation_delay_samples)
+    )
+
+
 def stability(
     config: AssistConfig, actual_plant: PlantParams | None = None, computation_delay_samples: int = 0
 ) -> dict[str, PoleReport]:
     """Continuous loop (design) and discrete loop (as run) pole reports."""
     return {
         "continuous": pole_report(closed_loop(config, discrete=False, actual_plant=actual_plant)),
-        "discrete": pole_report(
-            closed_loop(
-                config, discrete=True, actual_plant=actual_plant, computation_delay_samples=computation_delay_samples
-            )
-        ),
+        "discrete": discrete_stability(config, actual_plant, computation_delay_samples),
     }
 
 

@@ -38,7 +38,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller.analysis import stability
+from controller.analysis import discrete_stability
 from controller.conditions import ConditionSpec, torque_chirp
 from controller.telemetry import FIELDS
 from server.experiments_analysis import comparison_png, condition_summary, frequency_response_result, verdicts
@@ -253,7 +253,7 @@ class ExperimentManager:
                     except (ValueError, TypeError) as exc:
                         raise ChangeRefused(422, f"condition {spec.name}: {exc}") from None
             if cfg != base:
-                report = stability(cfg)["discrete"]
+                report = discrete_stability(cfg)
                 if not report.stable and not force:
                     least = pole_detail(report, cfg.sample_hz)
                     raise ChangeRefused(409, {

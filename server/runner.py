@@ -66,7 +66,7 @@ from dataclasses import dataclass, replace
 from enum import Enum
 from typing import Any, Callable
 
-from controller.analysis import PoleReport, closed_loop, pole_report
+from controller.analysis import PoleReport, discrete_stability
 from controller.assist import AssistConfig, AssistMode, PreparedConfig
 from controller.limiter import LimiterConfig
 from controller.loop import Event, EventLog, LoopCore, SafeCause, TickInputs
@@ -119,12 +119,6 @@ TARGET_RANGES: dict[str, tuple[float, float]] = {
     "target_damping_nms_per_rad": (0.0, 5.0),
 }
 """Accepted ranges of the target handlebar (kg·m², N·m·s/rad)."""
-
-
-def discrete_stability(config: AssistConfig) -> PoleReport:
-    """The guard: poles of the discrete closed loop as run (the continuous design loop is not needed here,
-    and computing it too would double the request thread's time holding the interpreter)."""
-    return pole_report(closed_loop(config, discrete=True))
 
 
 def pole_detail(report: PoleReport, sample_hz: float | None) -> dict[str, Any]:

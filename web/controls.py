@@ -289,12 +289,12 @@ def preview_text(runner: Any, changes: dict[str, Any]) -> str:
     if not changes or not hasattr(runner, "current_configs"):
         return ""
     try:
-        from controller.analysis import stability
+        from controller.analysis import discrete_stability
         from server.runner import build_config, pole_detail
 
         base, limits = runner.current_configs()
         cfg, _ = build_config(base, limits, changes)
-        report = stability(cfg)["discrete"]
+        report = discrete_stability(cfg)
         least = pole_detail(report, cfg.sample_hz)
     except ValueError as exc:
         return f"*pending change invalid:* {exc}"

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.analysis import closed_loop, frequency_response, margins, pole_report, stability
+from controller.analysis import closed_loop, discrete_stability, frequency_response, margins, pole_report, stability
 from controller.assist import AssistConfig, AssistMode
 from controller.linear_sim import simulate, sine_torque
 from controller.models import closed_loop_eq8
@@ -141,3 +141,10 @@ def test_stiffer_contact_erodes_the_dob_margin() -> None:
     assert radii[0] <= 1.0 + 1e-9  # free handlebar: stable (rigid-body pole at 1)
     assert all(b >= a - 1e-9 for a, b in zip(radii[1:], radii[2:]))
     assert radii[-1] > 1.0
+
+
+@pytest.mark.parametrize("omega_c_hz", [4.0, 12.0, 25.0])
+def test_the_guard_report_is_the_discrete_half_of_stability(omega_c_hz: float) -> None:
+    config = AssistConfig(omega_c_hz=omega_c_hz)
+    assert discrete_stability(config) == stability(config)["discrete"]
+    assert discrete_stability(config, computation_delay_samples=1) == stability(config, computation_delay_samples=1)["discrete"]

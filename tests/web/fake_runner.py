@@ -12,7 +12,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from controller.analysis import stability
+from controller.analysis import discrete_stability
 from controller.assist import AssistConfig
 from controller.telemetry import TelemetryRing
 
@@ -99,7 +99,7 @@ class FakeRunner:
                 AssistConfig(omega_c_hz=float(new["omega_c_hz"]), mode=new["assist_mode"]).with_spring(new["spring"]),
                 proportional_gain=float(new["proportional_gain"]),
             )
-            report = stability(cfg)["discrete"]
+            report = discrete_stability(cfg)
             if not report.stable and not force:
                 raise FakeChangeRefused(
                     409,
