@@ -520,7 +520,8 @@ class ExperimentManager:
         rec.event(None, "condition_start", spec.name, json.dumps({"index": index, "t0_s": t0, **spec.as_dict()}, default=str))
         if simulated:
             runner.request_sim_change(self._sim_changes(spec, t0, run))
-            runner.set_free_run(free)
+            # the loop paces itself at t0 − LAW_LEAD_S, however late this thread wakes up
+            runner.set_free_run(free, until_t_s=t0 - LAW_LEAD_S)
             self._wait_until(run, t0 - LAW_LEAD_S, spec)
             runner.set_free_run(False)
         runner.request_config_change(spec.config_changes(), force=run.force)
@@ -532,7 +533,8 @@ class ExperimentManager:
         if spec.excitation is not None and spec.injection == "assist":
             params = spec.excitation.params()
             runner.set_excitation(lambda t, _t0=t0: torque_chirp(t - _t0, **params))
-        runner.set_free_run(free)
+        # paced again at the end by the loop itself, so the next condition starts where this one ended
+        runner.set_free_run(free, until_t_s=t0 + spec.duration_s if simulated else None)
         n = len(run.specs)
         start_t = t0 - (HOLD_S if simulated else 0.0)
 

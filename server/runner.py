@@ -42,8 +42,9 @@ CONTRACT (used by server/routers and by web/view.py):
                                       detached and counted in status "sink_errors".
     runner.set_excitation(fn | None)  fn(t_s) N·m added to the law's command before the limiter (which
                                       bounds the sum; nothing in the safe state): the assist-path FRF
-    runner.set_free_run(free: bool) -> bool   switch free-running on/off (sim-paced backends only); returns
-                                      the state in force
+    runner.set_free_run(free: bool, until_t_s=None) -> bool   switch free-running on/off (sim-paced
+                                      backends only), optionally back to paced at backend time until_t_s
+                                      (by the loop thread itself); returns the state in force
     runner.subscribe(callback) -> unsubscribe
                                       callback(kind: str, payload: dict) with kind "config" (payload = new
                                       config dict), "sim" (new sim dict) or "event" (event dict: safe-state
@@ -375,6 +376,9 @@ class LoopRunner:
         self._sink_lock = threading.Lock()
         self.sink_errors = 0
         self._excitation: Callable[[float], float] | None = None
+        self._free_until_t_s: float | None = None
+        self.free_run_stopped_at_t_s: float | None = None
+        """Backend time of the sample at which a set_free_run(True, until_t_s) returned to pacing, s."""
         # notifications
         self._subscribers: list[Callback] = []
         self._notify_q: queue.SimpleQueue[tuple[str, dict[str, Any]] | None] = queue.SimpleQueue()
@@ -586,6 +590,12 @@ class LoopRunner:
                 self._counters_snap = self._read_counters()
                 if sample is not None:
                     self._last_health = sample.detail if not sample.usable else ""
+            if free:
+                until = self._free_until_t_s
+                if until is not None and sample is not None and sample.t_s >= until:
+                    self._free_until_t_s = None
+                    self.free_run_stopped_at_t_s = sample.t_s
+                    self.free_run = False  # paced from the next tick (re-read at the top)
             if free and tick % 64 == 0:
                 time.sleep(0)  # let the request threads in
 
@@ -851,11 +861,15 @@ class LoopRunner:
         For the assist-path frequency response; the telemetry's assist_torque_nm includes it."""
         self._excitation = excitation
 
-    def set_free_run(self, free: bool) -> bool:
+    def set_free_run(self, free: bool, until_t_s: float | None = None) -> bool:
         """Run as fast as possible (True) or paced in real time (False), from the next tick on.
 
+        With `until_t_s` (s of backend time) the loop thread itself returns to pacing at the first
+        sample at or after that time: a caller that waits for a sim time to act must not depend on
+        its own wake-up latency (free-running, 50 ms late is a second of sim time).
         Only honoured when the backend is paced by simulation; returns the state in force.
         """
+        self._free_until_t_s = until_t_s if free else None
         self.free_run = bool(free and self.backend.paced_by_simulation)
         return self.free_run
 

@@ -248,3 +248,25 @@ def test_gc_pauses_are_timed_per_generation() -> None:
     assert gens[2]["max_s"] > 0.0
     gc.collect(2)  # after uninstall nothing more is counted
     assert pauses.snapshot()["generations"][2]["count"] == gens[2]["count"]
+
+
+def test_free_run_until_returns_to_pacing_at_that_sample() -> None:
+    runner = LoopRunner(SimBike(mass_kg=10.0), AssistConfig(), LimiterConfig(), free_run=False, watchdog_s=None)
+    runner.start()
+    try:
+        _run_ticks(runner, 10)
+        assert runner.set_free_run(True, until_t_s=2.0) is True
+        deadline = time.monotonic() + 20.0
+        while runner.free_run and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert runner.free_run is False
+        # the loop thread itself stopped at the first sample at or after 2 s, not when this thread looked
+        stopped = runner.free_run_stopped_at_t_s
+        assert stopped is not None and 2.0 <= stopped < 2.0 + 1.5e-3
+        # and a plain set_free_run(True) forgets any earlier bound
+        runner.set_free_run(True, until_t_s=1e9)
+        runner.set_free_run(False)
+        runner.set_free_run(True)
+        assert runner._free_until_t_s is None
+    finally:
+        runner.stop()
