@@ -53,6 +53,7 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import REPO, Bar, finish, now_utc, parser  # noqa: E402
+from tests.web.conftest import free_port, viser_camera_message  # noqa: E402
 
 VARIANTS: dict[str, list[str]] = {
     "default": [],
@@ -72,12 +73,6 @@ def process_cpu_s(pid: int) -> float:
     """User + system CPU time of a process (all its threads), s, from /proc."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def machine_probe(seconds: float, spin_s: float = 200e-6) -> dict[str, Any]:
@@ -171,8 +166,6 @@ class Server:
 async def _view_client(url: str, stop: asyncio.Event, counts: list[int]) -> None:
     import viser
     import websockets
-
-    from tests.web.conftest import viser_camera_message
 
     async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None) as ws:  # type: ignore[list-item]
         await ws.send(viser_camera_message())  # as a browser does: only then viser counts the client (and builds its controls)

@@ -6,38 +6,25 @@ No timing bar is ever asserted here: timing is the benchmark's business, not a t
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.benchmarks.smoke import finite_positive
+from tests.benchmarks.smoke import run_smoke
+
 TIMEOUT_S = 180
 
 
-def _finite_positive(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
-
-
 def test_batch_sim_smoke(tmp_path: Path) -> None:
-    out = tmp_path / "x.json"
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "batch_sim.py"), "--smoke", "--out", str(out)],
-        cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S,
-    )
-    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    result = json.loads(out.read_text())
-    assert result["benchmark"] == "batch_sim" and result["smoke"] is True
+    result = run_smoke("batch_sim", tmp_path, TIMEOUT_S)
     figures = result["figures"]
 
     for key in ("x_real_time", "powersteer_wall_s", "powersteer_ticks_per_s", "speed_ratio_vs_python_control",
                 "speed_ratio_min_over_runs"):
-        assert _finite_positive(figures[key]), (key, figures[key])
-    assert figures["python_control_wall_s"] and all(_finite_positive(v) for v in figures["python_control_wall_s"].values())
+        assert finite_positive(figures[key]), (key, figures[key])
+    assert figures["python_control_wall_s"] and all(finite_positive(v) for v in figures["python_control_wall_s"].values())
     # the trajectory error is reported, as a finite figure (its size is judged by the correctness test below)
     for key in ("theta_h_error_rms_deg", "theta_h_error_max_deg", "motor_torque_error_rms_nm"):
         assert isinstance(figures[key], float) and math.isfinite(figures[key]) and figures[key] >= 0.0, (key, figures[key])
@@ -54,7 +41,7 @@ def test_batch_sim_smoke(tmp_path: Path) -> None:
     assert any(name.startswith("× real time") for name in bars)
     assert any(name.startswith("speed ratio vs python-control") for name in bars)
     for bar in bars.values():
-        assert _finite_positive(bar["measured"]) and bar["limit"] > 0 and bar["op"] == ">="
+        assert finite_positive(bar["measured"]) and bar["limit"] > 0 and bar["op"] == ">="
 
 
 def test_python_control_model_agrees_with_the_sim_on_a_stable_run() -> None:

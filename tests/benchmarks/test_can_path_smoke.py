@@ -5,51 +5,16 @@ Checks that the figures are there, finite and plausible; never judges a timing b
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
-from typing import Any
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.benchmarks.smoke import finite, run_smoke
+
 TIMEOUT_S = 120
 
 
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _run_smoke(out: Path) -> subprocess.CompletedProcess[str]:
-    # own session: on a timeout the benchmark and its emulator child go down together (by group id)
-    process = subprocess.Popen(
-        [sys.executable, "benchmarks/can_path.py", "--smoke", "--out", str(out)],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        stdout, stderr = process.communicate(timeout=TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        stdout, stderr = "", "timed out"
-    finally:
-        if process.poll() is None:  # still running: take its emulator child down with it
-            os.killpg(process.pid, signal.SIGKILL)
-            process.communicate()
-    # (an emulator child whose benchmark died some other way exits by itself: it watches its parent)
-    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
-
-
 def test_can_path_smoke(tmp_path: Path) -> None:
-    out = tmp_path / "x.json"
-    done = _run_smoke(out)
-    assert done.returncode == 0, f"exit {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
-    result = json.loads(out.read_text())
-    assert result["benchmark"] == "can_path" and result["smoke"] is True
+    result = run_smoke("can_path", tmp_path, TIMEOUT_S)  # its own session: the emulator child dies with it
     figures = result["figures"]
 
     # computed from the DBC: loads in (0, 100) %, 500 kbit/s exactly twice 1 Mbit/s, worst case ≥ nominal
@@ -57,8 +22,8 @@ def test_can_path_smoke(tmp_path: Path) -> None:
     assert total["frames_per_s"] > 0
     for kind in ("nominal", "worst_case", "measured_stuffing"):
         fast, slow = total[f"load_pct_1000k_{kind}"], total[f"load_pct_500k_{kind}"]
-        assert _finite(fast) and 0 < fast < 100, (kind, fast)
-        assert _finite(slow) and 0 < slow <= 200 and math.isclose(slow, 2 * fast, rel_tol=1e-9), (kind, fast, slow)
+        assert finite(fast) and 0 < fast < 100, (kind, fast)
+        assert finite(slow) and 0 < slow <= 200 and math.isclose(slow, 2 * fast, rel_tol=1e-9), (kind, fast, slow)
     assert total["load_pct_1000k_nominal"] <= total["load_pct_1000k_measured_stuffing"] <= total["load_pct_1000k_worst_case"]
     for name, frame in figures["computed"]["per_frame"].items():
         assert frame["frames_per_s"] > 0 and frame["bits_nominal"] < frame["bits_worst_case"], name
@@ -74,12 +39,12 @@ def test_can_path_smoke(tmp_path: Path) -> None:
         directions = {entry["direction"] for entry in per_id.values()}
         assert directions == {"controller→bike", "bike→controller"}, key
         for name, entry in per_id.items():
-            assert _finite(entry["frames_per_s"]) and entry["frames_per_s"] > 0, (key, name)
+            assert finite(entry["frames_per_s"]) and entry["frames_per_s"] > 0, (key, name)
             assert 111 <= entry["mean_stuffed_bits"] <= 135, (key, name, entry["mean_stuffed_bits"])
         load = measured["bus_load"]
         for kind in ("actual_stuffing", "nominal", "worst_case"):
             fast, slow = load[f"load_pct_1000k_{kind}"], load[f"load_pct_500k_{kind}"]
-            assert _finite(fast) and 0 < fast < 100, (key, kind, fast)
+            assert finite(fast) and 0 < fast < 100, (key, kind, fast)
             assert math.isclose(slow, 2 * fast, rel_tol=1e-9), (key, kind)
         assert load["load_pct_1000k_nominal"] <= load["load_pct_1000k_actual_stuffing"] <= load["load_pct_1000k_worst_case"]
         latency = measured["latency"]
@@ -87,12 +52,12 @@ def test_can_path_smoke(tmp_path: Path) -> None:
             dist = latency[name]
             assert dist["n"] > 0, (key, name)
             for stat in ("p50", "p99", "max"):
-                assert _finite(dist[stat]) and dist[stat] > 0, (key, name, stat, dist)
+                assert finite(dist[stat]) and dist[stat] > 0, (key, name, stat, dist)
             assert dist["p50"] <= dist["p99"] <= dist["max"], (key, name, dist)
         assert latency["emulator_counter_mismatches"] == 0, key
         loop = measured["loop"]
         assert loop["ticks"] > 0 and loop["overruns"] >= 0, key
-        assert _finite(loop["period_us"]["p99"]) and loop["period_us"]["p99"] > 0, key
+        assert finite(loop["period_us"]["p99"]) and loop["period_us"]["p99"] > 0, key
         errors = measured["errors"]
         for name in ("stale_samples", "bad_checksum", "bad_counter", "emulator_bad_checksum", "emulator_bad_counter"):
             assert isinstance(errors[name], int) and errors[name] >= 0, (key, name)
@@ -103,7 +68,7 @@ def test_can_path_smoke(tmp_path: Path) -> None:
     bars = {bar["name"]: bar for bar in result["bars"]}
     assert set(bars) == {"bus load at 1 Mbit/s (worst-case stuffing)", "sensor→command latency p99"}
     for bar in bars.values():
-        assert _finite(bar["measured"]) and bar["measured"] > 0 and _finite(bar["limit"]), bar
+        assert finite(bar["measured"]) and bar["measured"] > 0 and finite(bar["limit"]), bar
     assert bars["bus load at 1 Mbit/s (worst-case stuffing)"]["limit"] == 50.0
     assert bars["sensor→command latency p99"]["limit"] == 1000.0
     assert result["machine"]["load_avg_1m"] is not None

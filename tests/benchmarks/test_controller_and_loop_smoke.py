@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.benchmarks.conftest import finite_positive, run_smoke
+from tests.benchmarks.smoke import finite_positive, run_smoke
 
 
 def test_controller_tick_smoke(tmp_path: Path) -> None:

@@ -5,48 +5,30 @@ Timing is for the benchmark itself: nothing here judges a bar.
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
-from typing import Any
 
+from tests.benchmarks.smoke import finite_positive
+from tests.benchmarks.smoke import run_smoke
 from tests.web.conftest import CHROMIUM
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _positive(x: Any) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
 def test_view_traffic_smoke_writes_figures_and_bars(tmp_path: Path) -> None:
-    out = tmp_path / "x.json"
-    proc = subprocess.run(
-        [sys.executable, "benchmarks/view_traffic.py", "--smoke", "--out", str(out)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    result = json.loads(out.read_text())
-    assert result["benchmark"] == "view_traffic" and result["smoke"] is True
+    result = run_smoke("view_traffic", tmp_path, 120.0)
     figures = result["figures"]
 
     two = figures["raw_clients_2"]
     assert len(two["per_client_bytes_per_s"]) == 2
-    assert all(_positive(b) for b in two["per_client_bytes_per_s"])
-    assert _positive(two["max_bytes_per_s"])
-    assert all(_positive(f) for f in two["per_client_frames_per_s"])
+    assert all(finite_positive(b) for b in two["per_client_bytes_per_s"])
+    assert finite_positive(two["max_bytes_per_s"])
+    assert all(finite_positive(f) for f in two["per_client_frames_per_s"])
     by_message = two["client0_bytes_per_s_by_message"]
     assert by_message and all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in by_message.values())
     assert any(k.startswith("GuiUpdateMessage[data]") for k in by_message)  # the chart updates were decoded
 
     for key in ("loop_0_clients", "loop_2_clients"):
         loop = figures[key]
-        assert _positive(loop["rate_hz"]), loop
+        assert finite_positive(loop["rate_hz"]), loop
         assert isinstance(loop["overruns"], int) and loop["overruns"] >= 0
 
     lag_p95 = figures["summary"]["lag_ms_p95"]
