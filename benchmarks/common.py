@@ -51,14 +51,42 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
+def cpu_times() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat, or None where there is none."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = [int(v) for v in fh.readline().split()[1:9]]  # user … steal (guest is inside user)
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
+
+
+def steal_fraction(since: tuple[int, int] | None, until: tuple[int, int] | None = None) -> float | None:
+    """The fraction of CPU time the hypervisor gave to other guests between two `cpu_times()`.
+
+    On this shared VM it is what a timing figure mostly depends on: a loop that wants the CPU
+    every millisecond is late whenever its vCPU is not running at all.
+    """
+    until = until or cpu_times()
+    if since is None or until is None or until[1] <= since[1]:
+        return None
+    return (until[0] - since[0]) / (until[1] - since[1])
+
+
+_CPU_AT_START = cpu_times()
+
+
 def machine_info() -> dict[str, Any]:
-    """CPU, cores, Python, kernel, load average and commit: what a figure is only valid for."""
+    """CPU, cores, Python, kernel, load average, CPU steal since the benchmark started and commit:
+    what a figure is only valid for."""
+    steal = steal_fraction(_CPU_AT_START)
     return {
         "cpu": cpu_model(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "kernel": platform.release(),
         "load_avg_1m": round(os.getloadavg()[0], 2),
+        "cpu_steal_fraction": None if steal is None else round(steal, 4),
         "commit": git_commit(),
     }
 
@@ -138,7 +166,9 @@ def finish(
     out = args.out if getattr(args, "out", None) is not None else DEFAULT_OUT_DIR / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"# {name} — {machine()} — {result['started_utc']} — load average {result['machine']['load_avg_1m']}")
+    steal = result["machine"]["cpu_steal_fraction"]
+    print(f"# {name} — {machine()} — {result['started_utc']} — load average {result['machine']['load_avg_1m']}"
+          f" — CPU steal {'n/a' if steal is None else f'{100 * steal:.1f} %'} during the run")
     for bar in bars:
         verdict = {True: "met", False: "NOT MET", None: "n/a"}[bar.met] if not result["smoke"] else "smoke (not judged)"
         shown = "—" if bar.measured is None else f"{bar.measured:.4g}"

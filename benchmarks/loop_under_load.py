@@ -60,7 +60,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import supervision  # noqa: E402
-from benchmarks.common import REPO, Bar, finish, now_utc, parser  # noqa: E402
+from benchmarks.common import REPO, Bar, cpu_times, finish, now_utc, parser, steal_fraction  # noqa: E402
 from benchmarks.pacing_probe import PERIOD_S, summarise  # noqa: E402
 from benchmarks.serve_load import LoadSpec, ServerProcess, become_subreaper, live_mark, offered_load, sim_over_wall  # noqa: E402
 
@@ -147,7 +147,9 @@ def loaded_window(server: ServerProcess, spec: LoadSpec) -> dict[str, Any]:
         status = (await http.get("/api/status")).json()
         return {"mark": live_mark(shm), "status": status}
 
+    cpu0 = cpu_times()
     raw = asyncio.run(offered_load(server, spec, begin, end))
+    steal = steal_fraction(cpu0)
     began, ended = raw.pop("began"), raw.pop("ended")
     status = ended["status"]
     ratio = sim_over_wall(began["mark"], ended["mark"])
@@ -163,6 +165,7 @@ def loaded_window(server: ServerProcess, spec: LoadSpec) -> dict[str, Any]:
         "safe_state_at_end": status["safety"]["safe_state"],
         "safe_cause_at_end": status["safety"]["cause"],
         "sensor_gaps": status.get("sensor_gaps"),
+        "cpu_steal_fraction": steal,
         **raw,
     }
 
@@ -309,7 +312,11 @@ def _print_variant(name: str, v: dict[str, Any]) -> None:
           f"late ticks {v['late_ticks']} ({100 * (v['late_fraction'] or 0):.3f} %) | overruns {v['overrun_ticks']} "
           f"({100 * (v['overrun_fraction'] or 0):.3f} %), missed {v['missed_cycles']} | sim/wall {v['sim_over_wall']:.5f} | "
           f"rt {v['loop']['rt_priority']} cpu {v['loop']['cpu']} locked {v['loop']['memory_locked']} gc {v['loop']['gc_mode']} | "
-          f"server {v['server_cpu_cores']:.2f} + loop {v['loop_process_cpu_cores']:.2f} cores", flush=True)
+          f"server {v['server_cpu_cores']:.2f} + loop {v['loop_process_cpu_cores']:.2f} cores | steal {_pct(v['cpu_steal_fraction'])}", flush=True)
+
+
+def _pct(fraction: float | None) -> str:
+    return "n/a" if fraction is None else f"{100 * fraction:.1f} %"
 
 
 def main() -> int:
@@ -350,7 +357,8 @@ def main() -> int:
                 raws[kind].append(raw)
                 p = figures["probes"][f"{kind}_{when}"]
                 print(f"probe {kind:6s} {when:6s} late p50 {p['p50']:6.1f} p99 {p['p99']:7.1f} p99.9 {p['p999']:8.1f} "
-                      f"max {p['max']:8.1f} µs | late ticks {p['late_ticks']} of {p['ticks']} (fifo granted: {p['fifo_granted']})",
+                      f"max {p['max']:8.1f} µs | late ticks {p['late_ticks']} of {p['ticks']} (fifo granted: {p['fifo_granted']}) "
+                      f"| steal {_pct(p.get('cpu_steal_fraction'))}",
                       flush=True)
 
         probes("before")

@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import cpu_times, steal_fraction  # noqa: E402
 from server.loop.pacing import ClockPacer  # noqa: E402
 
 PERIOD_S = 1e-3
@@ -80,11 +81,13 @@ def main(argv: list[str] | None = None) -> int:
         except OSError as exc:
             refused = f"SCHED_FIFO {args.fifo}: {exc}"
     gc.disable()
+    cpu0 = cpu_times()
     lateness, missed = probe(args.seconds, args.spin_us * 1e-6)
+    steal = steal_fraction(cpu0)
     if args.raw is not None:
         np.savez(args.raw, lateness=lateness, missed=missed)
     print(json.dumps({**summarise(lateness, missed), "fifo_asked": args.fifo, "fifo_granted": granted, "refused": refused,
-                      "spin_us": args.spin_us}))
+                      "spin_us": args.spin_us, "cpu_steal_fraction": steal}))
     return 0
 
 

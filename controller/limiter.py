@@ -79,7 +79,6 @@ def _clamp(value, bound):  # type: ignore[no-untyped-def]
 
 # Layout of the limiter's arrays.
 CFG_MAX_ABS, CFG_MAX_SLEW, CFG_SAFE_RAMP_S, CFG_SAFE_RAMP_RATE = range(4)
-CFG_SIZE = 4
 ST_LAST, ST_RAMP_RATE, ST_RAMP_SET = range(3)
 """The last applied torque, N·m; the safe-state ramp's rate, N·m/s, valid while ST_RAMP_SET is 1."""
 ST_SIZE = 3

@@ -204,7 +204,9 @@ class SupervisionPolicy:
         silence > latch_s           latch the safe state (cause "supervisor"): the server hangs
 
     The server's end of the channel closing (it died) latches at once, whatever this says.
-    Defaults: ramp within 100 ms of silence (issue 11's bound); latch after 1 s, because a busy
+    Defaults: ramp after 90 ms of silence, so that the loop acts within 100 ms of the server
+    falling silent (issue 11's bound): the last heartbeat came up to one heartbeat period (10 ms)
+    before that (at 100 ms the benchmark measured 94–102 ms); latch after 1 s, because a busy
     machine can stall a healthy server longer than 100 ms — a browser rendering the view in
     software on this 2-core VM stalled the whole server process 60–360 ms (PREEMPT_NONE kernel:
     its kernel work is not preempted even for real-time threads) — and an assist latched by such
@@ -215,7 +217,7 @@ class SupervisionPolicy:
         latch_s: silence after which the safe state latches, s.
     """
 
-    ramp_s: float = 0.1
+    ramp_s: float = 0.09
     latch_s: float = 1.0
 
     def __post_init__(self) -> None:

@@ -119,7 +119,6 @@ def _highpass_coefficients(corner_hz: float, sample_hz: float) -> tuple[float, f
 # Layout of the monitor's arrays. Configuration:
 (CFG_B0, CFG_B1, CFG_B2, CFG_A1, CFG_A2, CFG_THETA_AMPLITUDE, CFG_TORQUE_AMPLITUDE, CFG_MAX_HALF_PERIOD_TICKS,
  CFG_MAX_REVERSAL_TICKS, CFG_HALF_CYCLES, CFG_LIMITER_REVERSALS, CFG_SAMPLE_HZ) = range(12)  # fmt: skip
-CFG_SIZE = 12
 # State: the tick count, the two high-passes, the peaks, the verdict, then three alternation counters.
 (ST_TICK, ST_STARTED, ST_TH_X1, ST_TH_X2, ST_TH_Y1, ST_TH_Y2, ST_TM_X1, ST_TM_X2, ST_TM_Y1, ST_TM_Y2,
  ST_TH_PEAK, ST_TM_PEAK, ST_REASON, ST_FREQUENCY_HZ) = range(14)  # fmt: skip

@@ -200,12 +200,19 @@ class PointMargin:
 
 
 def _least_stable(eig: np.ndarray, dt_s: float) -> tuple[float, complex, int]:
-    """(σ 1/s, the pole, rigid-body poles) of the discrete poles `eig`, the rigid-body mode excluded."""
+    """(σ 1/s, the pole, rigid-body poles) of the discrete poles `eig`, the rigid-body mode excluded.
+
+    One pole at z = 1 is the bar's free rotation (it neither grows nor decays: no restoring
+    torque); a second one is a drift that grows with time, so then σ is at most 0.
+    """
     rigid = np.abs(eig - 1.0) < RIGID_MODE_TOL
     rest = eig[~rigid]
     worst = complex(rest[int(np.argmax(np.abs(rest)))])
     sigma = -math.log(abs(worst)) / dt_s
-    return sigma, worst, int(rigid.sum())
+    n_rigid = int(rigid.sum())
+    if n_rigid > 1:
+        sigma = min(sigma, 0.0)
+    return sigma, worst, n_rigid
 
 
 class LoopFamily:
@@ -241,9 +248,7 @@ class LoopFamily:
             controller_ss=self._controllers[point.spring],
         )
         self.evaluations += 1
-        sigma, worst, rigid = _least_stable(np.linalg.eigvals(loop.A), cfg.dt_s)
-        if rigid > 1:
-            sigma = min(sigma, 0.0)
+        sigma, worst, _ = _least_stable(np.linalg.eigvals(loop.A), cfg.dt_s)
         Ap = plant_state_space(plant)[0]
         Ap[3, 2] -= stiffness / plant.loaded.inertia_kgm2
         Ap[3, 3] -= damping / plant.loaded.inertia_kgm2

@@ -60,7 +60,7 @@ class Settings(BaseSettings):
     lock_memory: bool = Field(True, description="mlockall() in the loop process where permitted, so no page fault stalls a tick.")
     loop_gc: Literal["freeze", "off", "on"] = Field("freeze", description='The loop process\'s garbage collector: "freeze" its start-up heap (young generations still collected), "off" after start-up, or "on" (Python\'s default).')
     loop_spin_us: float = Field(200.0, ge=0.0, le=10_000.0, description="The loop busy-waits this long before each clock deadline instead of sleeping, µs (benchmarks/loop_under_load.py).")
-    supervisor_ramp_s: float = Field(0.1, ge=0.02, le=10.0, description="While the server has not spoken to the loop for this long, the loop ramps its assist to zero (unlatched), s; the server sends a heartbeat every 10 ms.")
+    supervisor_ramp_s: float = Field(0.09, ge=0.02, le=10.0, description="While the server has not spoken to the loop for this long, the loop ramps its assist to zero (unlatched), s; the server sends a heartbeat every 10 ms.")
     supervisor_latch_s: float = Field(1.0, ge=0.02, le=60.0, description="A server silent this long hangs: the loop latches the safe state (cause supervisor), s.")
     sensor_gap_hold_s: float = Field(0.004, ge=0.0, le=1.0, description="A sensor gap up to this long only holds the assist torque, s (controller.loop.SensorGapPolicy).")
     sensor_gap_latch_s: float = Field(0.020, ge=0.0, le=1.0, description="A sensor gap up to this long ramps the assist towards zero without latching; longer latches the safe state (cause stale), s.")

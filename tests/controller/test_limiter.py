@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from controller.limiter import LimiterConfig, TorqueLimiter
+from controller import limiter as limiter_module
+from controller.limiter import ST_LAST, TORQUE_LIMIT_CEILING_NM, LimiterConfig, TorqueLimiter, config_array
 
 DT = 1e-3
 
@@ -90,6 +91,71 @@ def test_lowering_the_limit_applies_at_once() -> None:
 def test_bad_limits_rejected(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         LimiterConfig(**kwargs)
+
+
+def test_the_shipped_limits_and_the_ceiling() -> None:
+    """The defaults are the reviewed limits the docs state (docs/experiments.md: 5 N·m, 200 N·m/s;
+    the safe ramp 50 ms), and no configuration gets past the drive's 20 N·m ceiling, not even by
+    the smallest step above it."""
+    assert LimiterConfig() == LimiterConfig(max_abs_nm=5.0, max_slew_nm_per_s=200.0, safe_ramp_s=0.05)
+    assert TORQUE_LIMIT_CEILING_NM == 20.0
+    assert LimiterConfig(max_abs_nm=TORQUE_LIMIT_CEILING_NM).max_abs_nm == 20.0
+    with pytest.raises(ValueError, match="max_abs_nm"):
+        LimiterConfig(max_abs_nm=math.nextafter(TORQUE_LIMIT_CEILING_NM, math.inf))
+
+
+def test_limits_cannot_be_changed_behind_the_limiters_back() -> None:
+    """A LimiterConfig is immutable (the loop and the server share them); the limiter reports the
+    config it runs and its arrays are the ones it steps (what the compiled loop is handed)."""
+    cfg = LimiterConfig(max_abs_nm=3.0)
+    with pytest.raises(AttributeError):
+        cfg.max_abs_nm = 19.0  # type: ignore[misc]
+    lim = TorqueLimiter(cfg)
+    assert lim.config is cfg
+    new = LimiterConfig(max_abs_nm=2.0, max_slew_nm_per_s=50.0)
+    lim.reconfigure(new)
+    assert lim.config is new
+    limits, state = lim.arrays
+    assert list(limits) == list(config_array(new))
+    out = lim.step(2.0, DT)
+    assert state[ST_LAST] == lim.last_applied_nm == pytest.approx(50.0 * DT)
+    with pytest.raises(AttributeError):
+        out.applied_nm = 19.0  # type: ignore[misc]  # what was written is what is recorded
+
+
+@pytest.mark.parametrize("safe", [False, True])
+def test_a_corrupted_state_still_gives_a_finite_zero(safe: bool) -> None:
+    """Belt and braces: should the remembered torque ever be NaN (a corrupted state array, which
+    no finite input produces), the limiter applies 0 N·m, not NaN, and goes on from there."""
+    lim = TorqueLimiter(LimiterConfig(max_abs_nm=5.0, max_slew_nm_per_s=100.0))
+    lim._last_nm = math.nan
+    assert lim.step(3.0, DT, safe=safe).applied_nm == 0.0
+    assert lim.last_applied_nm == 0.0
+    assert lim.step(3.0, DT).applied_nm == pytest.approx(100.0 * DT)
+
+
+def test_the_array_layouts_give_every_field_its_own_slot() -> None:
+    """The limits array is `config_array`'s (one slot per CFG_* field) and the state array has
+    exactly the ST_* fields, each in its own slot."""
+    cfg_fields = sorted(v for k, v in vars(limiter_module).items() if k.startswith("CFG_"))
+    st_fields = sorted(v for k, v in vars(limiter_module).items() if k.startswith("ST_") and k != "ST_SIZE")
+    assert cfg_fields == list(range(len(config_array(LimiterConfig()))))
+    assert st_fields == list(range(limiter_module.ST_SIZE))
+    assert TorqueLimiter(LimiterConfig()).arrays[1].shape == (limiter_module.ST_SIZE,)
+
+
+def test_reset_forgets_the_last_torque() -> None:
+    """After reset the slew limit starts from 0 N·m (the drive is known to be at zero) and a safe
+    ramp has nothing left to ramp."""
+    lim = TorqueLimiter(LimiterConfig(max_abs_nm=5.0, max_slew_nm_per_s=100.0))
+    for _ in range(40):
+        lim.step(5.0, DT)
+    assert lim.last_applied_nm == pytest.approx(4.0)
+    lim.reset()
+    assert lim.last_applied_nm == 0.0
+    assert lim.step(5.0, DT).applied_nm == pytest.approx(100.0 * DT)  # one slew step from zero, not from 4 N·m
+    lim.reset()
+    assert lim.step(3.0, DT, safe=True).applied_nm == 0.0
 
 
 @pytest.mark.parametrize("dt", [math.nan, math.inf, -math.inf, 0.0, -1e-3])

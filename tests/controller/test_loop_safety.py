@@ -327,7 +327,7 @@ def test_bad_policies_are_refused() -> None:
         with pytest.raises(ValueError):
             SupervisionPolicy(ramp, latch)
     assert SupervisionPolicy(1.0, 1.0) and SupervisionPolicy(0.1, 60.0)
-    assert SensorGapPolicy() == SensorGapPolicy(0.004, 0.020) and SupervisionPolicy() == SupervisionPolicy(0.1, 1.0)
+    assert SensorGapPolicy() == SensorGapPolicy(0.004, 0.020) and SupervisionPolicy() == SupervisionPolicy(0.09, 1.0)
 
 
 def test_gap_stats_start_at_zero() -> None:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from controller import oscillation
 from controller.oscillation import OscillationConfig, OscillationMonitor, OscillationReason
 
 FS = 1000.0
@@ -82,6 +83,28 @@ def test_six_fast_half_cycles_trip_five_do_not() -> None:
     assert not five.tripped and five.longest_runs["handlebar"] == 5
 
 
+def test_six_saturated_reversals_trip_five_do_not() -> None:
+    """The limiter limit cycle: the applied torque pinned at ±2 N·m (saturated), its sign reversed
+    every 0.3 s — slower than the handlebar and torque counters count (a half-cycle under 0.25 s),
+    within the limiter's 1/(2·1.2 Hz) — trips on the sixth reversal with the default thresholds."""
+    def feed(reversals: int) -> OscillationMonitor:
+        monitor = OscillationMonitor()
+        torque = 0.0
+        for k in range(reversals + 1):
+            torque = 2.0 * (1 if k % 2 else -1)
+            for _ in range(300):
+                if monitor.update(0.0, torque, True) is not OscillationReason.NONE:
+                    return monitor
+        for _ in range(2000):
+            monitor.update(0.0, torque, True)
+        return monitor
+
+    assert feed(6).reason is OscillationReason.LIMITER_ALTERNATION
+    five = feed(5)
+    assert not five.tripped and five.longest_runs["limiter"] == 5
+    assert five.longest_runs["torque"] < 5  # the slow reversals are not a torque oscillation
+
+
 def test_non_finite_input_is_ignored() -> None:
     clean, dirty = OscillationMonitor(), OscillationMonitor()
     for k in range(3000):
@@ -109,3 +132,27 @@ def test_a_trip_is_latched_reported_once_and_forgotten_by_reset() -> None:
     monitor.reset()
     assert not monitor.tripped and monitor.frequency_hz == 0.0 and max(monitor.longest_runs.values()) == 0
     assert monitor.peak_highpassed == (0.0, 0.0)
+
+
+def test_the_state_layout_gives_every_field_its_own_slot() -> None:
+    """The monitor's state array: the scalar fields and the three alternation counters (five fields
+    each) occupy distinct slots and fill ST_SIZE exactly, so no counter writes another's field."""
+    scalars = [v for k, v in vars(oscillation).items() if k.startswith("ST_") and k not in (
+        "ST_SIZE", "ST_THETA_COUNTER", "ST_TORQUE_COUNTER", "ST_LIMITER_COUNTER")]
+    fields = [v for k, v in vars(oscillation).items() if k.startswith("C_")]
+    counters = [oscillation.ST_THETA_COUNTER, oscillation.ST_TORQUE_COUNTER, oscillation.ST_LIMITER_COUNTER]
+    slots = scalars + [base + f for base in counters for f in fields]
+    assert len(fields) == 5 and len(scalars) == 14
+    assert sorted(slots) == list(range(oscillation.ST_SIZE))
+
+
+def test_the_thresholds_cannot_be_changed_under_a_running_monitor() -> None:
+    cfg = OscillationConfig()
+    with pytest.raises(AttributeError):
+        cfg.half_cycles = 100  # type: ignore[misc]
+    monitor = OscillationMonitor(cfg)
+    assert monitor.config is cfg
+    thresholds, state = monitor.arrays
+    assert thresholds.shape == (12,) and state.shape == (oscillation.ST_SIZE,)
+    monitor.update(0.1, 0.0, False)
+    assert state[oscillation.ST_TICK] == 1.0  # the array the monitor steps, not a copy

@@ -16,6 +16,7 @@ from controller.robustness import (
     Envelope,
     EnvelopePoint,
     LoopFamily,
+    _least_stable,
     robust_guard,
     robust_stability,
     target_floor,
@@ -196,3 +197,15 @@ def test_a_point_splits_its_stiffness_between_tyre_and_arms_within_their_ranges(
 def test_bad_envelopes_are_rejected(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         Envelope(**kwargs)
+
+
+def test_one_rigid_body_pole_is_left_out_and_a_second_one_is_a_drift() -> None:
+    """The least-stable pole leaves out the bar's free rotation (one pole at z = 1); two of them
+    are a double integrator that drifts, so the decay rate is then 0 at best, never positive."""
+    dt = 1e-3
+    sigma, worst, rigid = _least_stable(np.array([1.0, 0.5, 0.9 + 0.0j]), dt)
+    assert rigid == 1 and worst == 0.9 and sigma == pytest.approx(-math.log(0.9) / dt)
+    sigma, worst, rigid = _least_stable(np.array([1.0, 1.0 + 1e-12, 0.9]), dt)
+    assert rigid == 2 and worst == 0.9 and sigma == 0.0
+    sigma, _, rigid = _least_stable(np.array([1.0, 1.0, 1.01]), dt)  # growing already: stays negative
+    assert rigid == 2 and sigma == pytest.approx(-math.log(1.01) / dt)

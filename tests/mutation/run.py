@@ -141,6 +141,24 @@ def annotation_spans(source: str) -> list[tuple[tuple[int, int], tuple[int, int]
     return spans
 
 
+def kernel_decorator_spans(source: str) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """(start, end) positions of every `@kernel(...)` decorator (controller.kernels.kernel).
+
+    The mutants run with NUMBA_DISABLE_JIT=1, where `kernel(signature)` returns the function
+    itself: removing the decorator or editing its signature string changes nothing a test could
+    see here. The compiled function is checked against this same Python by tests/controller/
+    test_kernels.py and tests/hwio/test_batch.py instead, so these are left out, not counted.
+    """
+    spans = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for d in node.decorator_list:
+                if isinstance(d, ast.Call) and isinstance(d.func, ast.Name) and d.func.id == "kernel":
+                    # the "@" is one column before the expression, where RemoveDecorator starts
+                    spans.append(((d.lineno, max(d.col_offset - 1, 0)), (d.end_lineno or d.lineno, d.end_col_offset or 0)))
+    return spans
+
+
 def _inside(pos: tuple[int, int], spans: list[tuple[tuple[int, int], tuple[int, int]]]) -> bool:
     return any(start <= tuple(pos) < end for start, end in spans)
 
@@ -169,7 +187,10 @@ class Worker:
     def __init__(self, index: int) -> None:
         self.dir = scratch_copy()
         self.socket = str(self.dir / ".forkserver.sock")
-        env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
+        # NUMBA_DISABLE_JIT: the kernels (the limiter's, the loop's safety logic) run as the Python
+        # they are written in, so the line tracer sees which tests execute them and a mutant is not
+        # a 15-25 s compile; the compiled twins are checked against that Python by test_kernels.py
+        env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg", NUMBA_DISABLE_JIT="1")
         self.env = env
         self.log = open(self.dir / ".forkserver.log", "w")
         self.server = subprocess.Popen([sys.executable, str(self.dir / "tests/mutation/forkserver.py"), "serve", self.socket],
@@ -234,7 +255,7 @@ class Worker:
         subprocess.run([*cr, "init", str(cfg_path), str(db_path)], cwd=self.dir, env=self.env, check=True, capture_output=True)
         source = (self.dir / spec.path).read_text()
         ranges = line_ranges(source, spec.functions) if spec.functions else None
-        spans = annotation_spans(source) if spec.skip_annotations else []
+        spans = (annotation_spans(source) if spec.skip_annotations else []) + kernel_decorator_spans(source)
         left_out = re.compile("|".join(f"(?:{e})" for e in excluded)) if excluded else None
 
         def skipped(m: Any) -> bool:
@@ -244,7 +265,7 @@ class Worker:
 
         with use_db(str(db_path), WorkDB.Mode.open) as db:
             skip = [item.job_id for item in db.pending_work_items if any(skipped(m) for m in item.mutations)]
-            db.set_multiple_results(skip, WorkResult(output="operator left out, outside the safety functions, or in an annotation",
+            db.set_multiple_results(skip, WorkResult(output="operator left out, outside the safety functions, in an annotation or a @kernel decorator",
                                                      worker_outcome=WorkerOutcome.SKIPPED))
             result.total = len(db.pending_work_items)
         progress = threading.Thread(target=_report_progress, args=(spec.name, str(db_path), result), daemon=True)

@@ -305,7 +305,7 @@ def test_a_hung_server_latches_the_loop_and_a_reset_after_it_recovers_clears_it(
 
 
 def test_a_short_server_stall_ramps_the_assist_down_without_latching() -> None:
-    """Graded supervision: silent longer than supervisor_ramp_s (0.1 s) but shorter than
+    """Graded supervision: silent longer than supervisor_ramp_s (90 ms) but shorter than
     supervisor_latch_s (1 s), the loop ramps the assist towards zero and resumes by itself."""
     server = ServerProcess()
     try:
