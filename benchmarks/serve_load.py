@@ -77,6 +77,35 @@ def process_state(pid: int) -> str | None:
         return None
 
 
+def session_pids(sid: int) -> list[int]:
+    """Live (not zombie) processes of session `sid`, from /proc."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def end_session(sid: int, grace_s: float = 3.0) -> None:
+    """Let what is left of session `sid` end by itself, then SIGKILL the rest.
+
+    After its server, a pool worker exits within a second (server/worker_exit.py) and the
+    multiprocessing resource tracker then unlinks the server's semaphores. Killing the session at
+    once killed the tracker first: each SIGKILLed server left five `sem.mp-*` files in /dev/shm.
+    """
+    deadline = time.monotonic() + grace_s
+    while session_pids(sid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        os.killpg(sid, signal.SIGKILL)  # e.g. a loop process the server left behind
+    except ProcessLookupError:
+        pass
+
+
 def become_subreaper() -> None:
     """Orphans of our children (a SIGKILLed server's loop process) are re-parented to this process.
 
@@ -219,10 +248,7 @@ class ServerProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)  # a loop process it left behind
-        except ProcessLookupError:
-            pass
+        end_session(self.proc.pid)
         deadline = time.monotonic() + 5.0
         for pid in self.loop_pids:  # orphaned loop processes re-parented to us (become_subreaper)
             while process_state(pid) not in (None, "Z") and time.monotonic() < deadline:

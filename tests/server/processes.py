@@ -18,6 +18,8 @@ from typing import Any
 
 import httpx
 
+from benchmarks.serve_load import end_session
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -98,10 +100,7 @@ class ServerProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)  # the session: a loop process the server left behind
-        except ProcessLookupError:
-            pass
+        end_session(self.proc.pid)  # the session: workers, resource tracker, a loop process left behind
         self._log.close()
 
 
