@@ -43,7 +43,9 @@ def test_serve_subprocess_demo() -> None:
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        deadline = time.monotonic() + 20
+        # a hang detector, not a timing check: with two CPU hogs beside it the start (imports, the
+        # kernels' cache, the view, the loop process) took longer than the 20 s this once allowed
+        deadline = time.monotonic() + 120
         while True:
             assert proc.poll() is None, proc.communicate()
             try:
