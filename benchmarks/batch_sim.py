@@ -68,11 +68,10 @@ from controller.conditions import named_condition  # noqa: E402
 from controller.limiter import LimiterConfig  # noqa: E402
 from controller.loop import LoopCore, TickInputs  # noqa: E402
 from controller.telemetry import FIELDS  # noqa: E402
-from hwio.sim import SimBike, SimConfig  # noqa: E402
+from hwio.sim import SimBike, SimConfig, apply_knobs  # noqa: E402
 from server.loop.changes import build_config  # noqa: E402
 from server.loop.client import LoopClient, LoopOptions  # noqa: E402
 from hwio.batch import RunSpec, Segment, run as batch_run  # noqa: E402
-from hwio.sim import SimConfig, apply_knobs  # noqa: E402
 
 NAME = "batch_sim"
 BAR_X_REALTIME = 200.0

@@ -69,23 +69,26 @@ def process_memory_kib(pid: int) -> dict[str, int]:
     return {key: int(line.split()[1]) for line in lines for key in ("VmRSS", "VmLck") if line.startswith(key + ":")}
 
 
-def process_state(pid: int) -> str | None:
-    """The /proc state letter of `pid` (R, S, Z, …), None when there is no such process."""
+def _stat_fields(stat: Path) -> list[str] | None:
+    """The fields of a /proc/PID/stat after the command name (state, ppid, pgrp, session, …); None when gone."""
     try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return stat.read_text().rsplit(")", 1)[1].split()
     except (FileNotFoundError, ProcessLookupError, IndexError):
         return None
+
+
+def process_state(pid: int) -> str | None:
+    """The /proc state letter of `pid` (R, S, Z, …), None when there is no such process."""
+    fields = _stat_fields(Path(f"/proc/{pid}/stat"))
+    return fields[0] if fields else None
 
 
 def session_pids(sid: int) -> list[int]:
     """Live (not zombie) processes of session `sid`, from /proc."""
     pids = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError, IndexError):
-            continue
-        if int(fields[3]) == sid and fields[0] != "Z":
+        fields = _stat_fields(stat)
+        if fields and int(fields[3]) == sid and fields[0] != "Z":
             pids.append(int(stat.parent.name))
     return pids
 

@@ -29,8 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import Bar, finish, now_utc, parser  # noqa: E402
 from benchmarks.serve_load import ServerProcess, become_subreaper, process_cpu_s  # noqa: E402
-
-FINAL = ("done", "failed", "cancelled", "interrupted")
+from server.experiments.runs import FINAL  # noqa: E402  (a sweep ends in the same statuses as a run)
 
 
 def run_sweep(server: ServerProcess, duration_s: float, grid: dict[str, list[Any]], timeout_s: float = 600.0) -> dict[str, Any]:
