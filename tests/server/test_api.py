@@ -47,7 +47,8 @@ def _restore(sim_server: LiveServer) -> Any:
     """Each test starts from the assisting configuration, out of the safe state."""
     c = sim_server.client
     assert c.patch("/api/config", json={**ASSISTING, "force": True}).status_code == 200
-    c.post("/api/reset")
+    r = c.post("/api/reset")
+    assert r.status_code == 200 and r.json()["safe_state"] is False, r.text
     yield
 
 
@@ -70,10 +71,13 @@ def test_config_round_trip(sim_server: LiveServer) -> None:
     assert CONFIG_KEYS <= set(cfg)
     assert cfg["omega_c_hz"] == 8.0 and cfg["spring"] == "B" and cfg["assist_mode"] == "dob"  # as the fixture set it
     assert cfg["stable"] is False and cfg["forced_unstable"] is True  # refused by the envelope guard, forced
-    r = c.patch("/api/config", json={"omega_c_hz": 10.0, "proportional_gain": 2.0, "torque_limit_nm": 4.0, "force": True})
+    # K_p = 0.5: with spring A and K_p·T̂_H (below) the sim runs this loop without a limit cycle; at
+    # K_p = 2 it oscillates within ≈ 1 s, and the motion it leaves outlasts the next test's reset
+    # (the oscillation monitor latched ASSISTING afterwards: a CI failure when this test ran slowly).
+    r = c.patch("/api/config", json={"omega_c_hz": 10.0, "proportional_gain": 0.5, "torque_limit_nm": 4.0, "force": True})
     assert r.status_code == 200, r.text
     new = r.json()
-    assert new["omega_c_hz"] == 10.0 and new["proportional_gain"] == 2.0 and new["torque_limit_nm"] == 4.0
+    assert new["omega_c_hz"] == 10.0 and new["proportional_gain"] == 0.5 and new["torque_limit_nm"] == 4.0
     assert c.get("/api/config").json() == new
     assert sim_server.loop.config_snapshot() == new
     r = c.patch("/api/config", json={"spring": "A", "assist_mode": "proportional_estimated", "force": True})
@@ -100,10 +104,16 @@ def _change_window(live: LiveServer, changes: dict[str, Any]) -> tuple[Any, int,
     return window, 500, after - before
 
 
+def _safety_report(live: LiveServer) -> dict[str, Any]:
+    """What a test failing on an unexpected safe state prints: the latch and the loop's last events."""
+    status = live.client.get("/api/status").json()
+    return {"safety": status["safety"], "events": status["events"][-6:]}
+
+
 def test_change_of_omega_c_keeps_assist_torque_continuous(sim_server: LiveServer) -> None:
     window, at, took = _change_window(sim_server, {"omega_c_hz": 6.0})
     applied = window.data["assist_torque_nm"]
-    assert not np.any(window.data["safe_state"])
+    assert not np.any(window.data["safe_state"]), _safety_report(sim_server)
     # the applied torque never steps by more than the slew limit (200 N·m/s × 1 ms), across the change too
     assert np.abs(np.diff(applied)).max() <= 200.0 * 1e-3 + 1e-9
 
