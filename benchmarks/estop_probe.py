@@ -8,8 +8,8 @@ phase of the tick), note the loop's tick count (shared memory), then POST /api/e
 that request runs, watch the telemetry ring (every ~0.1 ms) for the first row with safe_state 1
 and assist torque exactly 0 N·m. Per e-stop, on this machine's CLOCK_MONOTONIC:
 
-    applied_s   request start → the loop took the e-stop (the answer's applied_mono_s; that tick
-                wrote 0 N·m to the drive)
+    applied_s   request start → the tick that took the e-stop had written 0 N·m to the drive (the
+                answer's applied_mono_s: the loop acknowledges an e-stop after that write)
     row_seen_s  request start → this process saw that tick's telemetry row (an upper bound: it
                 includes the ring poll interval and this process's scheduling)
     answer_s    request start → the HTTP answer arrived
@@ -101,7 +101,7 @@ def row_offset(shm: LoopShm, reads: int = 200) -> int:
 def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str, Any]:
     shm = LoopShm.attach(shm_name, ShmLayout(), 1e-3)
     rng = random.Random(seed)
-    out: dict[str, list[Any]] = {k: [] for k in ("applied_s", "row_seen_s", "answer_s", "ticks", "row_is_applying_tick", "cause")}
+    out: dict[str, list[Any]] = {k: [] for k in ("applied_s", "sent_s", "row_seen_s", "answer_s", "ticks", "row_is_applying_tick", "cause")}
     failures: list[str] = []
     try:
         with httpx.Client(base_url=url, timeout=30.0, headers={"Authorization": f"Bearer {token}"}) as http:
@@ -124,6 +124,7 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str,
                     continue
                 tick = int(body["applied_at_tick"])
                 out["applied_s"].append(float(body["applied_mono_s"]) - t0)
+                out["sent_s"].append(float(body["sent_mono_s"]) - t0)
                 out["row_seen_s"].append(watch.seen_mono_s - t0)
                 out["answer_s"].append(t_answer - t0)
                 out["ticks"].append(tick - ticks0)

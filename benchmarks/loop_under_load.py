@@ -217,11 +217,14 @@ def estops_under_load(server: ServerProcess, count: int, spec: LoadSpec) -> dict
         "count": len(raw["applied_s"]),
         "all_under_load": probe["done_under_load"],
         "request_to_applied_ms": _dist(raw["applied_s"], 1e3),
+        "request_to_sent_ms": _dist(raw["sent_s"], 1e3),
+        "sent_to_applied_ms": _dist([a - s for a, s in zip(raw["applied_s"], raw["sent_s"])], 1e3),
         "request_to_row_seen_ms": _dist(own_row, 1e3),
         "request_to_answer_ms": _dist(raw["answer_s"], 1e3),
         "ticks_request_to_applied": _dist(raw["ticks"]),
         "rows_not_the_applying_tick": len(raw["row_is_applying_tick"]) - len(own_row),
-        "per_estop": {"applied_ms": [1e3 * v for v in raw["applied_s"]], "answer_ms": [1e3 * v for v in raw["answer_s"]],
+        "per_estop": {"applied_ms": [1e3 * v for v in raw["applied_s"]], "sent_ms": [1e3 * v for v in raw["sent_s"]],
+                      "answer_ms": [1e3 * v for v in raw["answer_s"]],
                       "ticks": raw["ticks"]},
         "safe_cause_in_answer": causes,
         "failures": raw["failures"],
@@ -373,7 +376,9 @@ def main() -> int:
         if "estop" in figures:
             e = figures["estop"]
             print(f"e-stop ×{e['count']}: request → applied p50 {e['request_to_applied_ms']['p50']:.2f} p99 "
-                  f"{e['request_to_applied_ms']['p99']:.2f} max {e['request_to_applied_ms']['max']:.2f} ms; → row seen p99 "
+                  f"{e['request_to_applied_ms']['p99']:.2f} max {e['request_to_applied_ms']['max']:.2f} ms (request → sent p50 "
+                  f"{e['request_to_sent_ms']['p50']:.2f} p99 {e['request_to_sent_ms']['p99']:.2f}, sent → applied p50 "
+                  f"{e['sent_to_applied_ms']['p50']:.2f} p99 {e['sent_to_applied_ms']['p99']:.2f}); → row seen p99 "
                   f"{e['request_to_row_seen_ms']['p99']:.2f} ms; ticks p99 {e['ticks_request_to_applied']['p99']:.0f} "
                   f"max {e['ticks_request_to_applied']['max']:.0f}; without HTTP (LoopClient, idle) p99 "
                   f"{figures['estop_channel']['request_to_applied_ms']['p99']:.2f} ms", flush=True)
@@ -394,8 +399,9 @@ def main() -> int:
         f"rule: {rule['applied']} — {rule['why']}",
         "probes: the loop's ClockPacer with an empty tick in a fresh process (benchmarks/pacing_probe.py); 'fifo' = SCHED_FIFO "
         f"{PROBE_FIFO_PRIORITY}, the shipped loop's priority; pooled = before and after together",
-        "e-stop: request start (this machine's monotonic clock) → the answer's applied_mono_s (the loop's monotonic clock when "
-        "its tick took the e-stop; that tick wrote 0 N·m); ticks from the loop's tick counter; includes the HTTP request",
+        "e-stop: request start (this machine's monotonic clock) → the answer's applied_mono_s (the loop's monotonic clock once "
+        "the tick that took the e-stop had written 0 N·m); split at the answer's sent_mono_s (the server sent it to the loop): "
+        "request → sent is HTTP and the server, sent → applied the command channel and the tick; ticks from the loop's tick counter",
         "supervision runs unloaded (no requests, no view clients); killed servers run without the view",
     ]
     parameters = {"seconds": args.seconds, "variants": names, "rate": args.rate, "view_clients": args.view_clients,

@@ -1,4 +1,10 @@
-"""Worker processes of the server (the simulation pool, the stability guard) end with the server.
+"""Worker processes of the server (the simulation pool, the stability guard): below the server's
+priority, one BLAS thread each, and they end with the server.
+
+Priority: a worker busy with sweeps or guard verdicts must not take the core from the server's
+request path (an e-stop over REST waited 30–400 ms behind an un-niced guard worker judging a
+slider's PATCHes, benchmarks/loop_under_load.py 2026-12-21); the loop runs at SCHED_FIFO and is
+never preempted by either.
 
 A `ProcessPoolExecutor` worker waits on its pipe forever when the server is killed (SIGKILL, OOM):
 it would keep its ≈ 250 MB and its niced core share until someone notices. `PR_SET_PDEATHSIG` is
@@ -14,6 +20,21 @@ import time
 
 POLL_S = 1.0
 """How often a worker checks that the server is still its parent, s."""
+WORKER_NICE = 10
+"""Added to a worker's nice value: CFS then gives a busy server thread ≈ 9× the worker's share."""
+
+
+def become_background_worker() -> None:
+    """A pool initializer's common part: exit with the parent, nice `WORKER_NICE`, one BLAS thread
+    (the matrices are small: more threads only add overhead and take cores)."""
+    exit_with_parent()
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:  # not permitted here: the worker runs at the server's priority
+        pass
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
 
 
 def exit_with_parent() -> None:

@@ -1,4 +1,9 @@
-"""Suite-wide settings: the Hypothesis profile of the property tests.
+"""Suite-wide settings: the Hypothesis profile of the property tests, and one temporary root.
+
+Temporary files: every `tempfile` directory the suite makes (servers' data directories, browser
+profiles, emulator status files — in this process and, through TMPDIR, in the processes it
+starts) goes under one root per session, removed when the session ends. A run used to leave
+≈ 200 directories in /tmp.
 
 A verdict must never depend on the machine's speed or load, nor on luck: no per-example
 deadline (Hypothesis' default 200 ms is a timing assertion), and derandomised, so every run
@@ -7,7 +12,20 @@ tries the same examples (the ones the property tests were checked against, mutan
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 from hypothesis import HealthCheck, settings
+
+SESSION_TMP = tempfile.mkdtemp(prefix="powersteer-tests-")
+tempfile.tempdir = SESSION_TMP
+os.environ["TMPDIR"] = SESSION_TMP
+
+
+def pytest_sessionfinish(session: object, exitstatus: int) -> None:
+    shutil.rmtree(SESSION_TMP, ignore_errors=True)
+
 
 settings.register_profile(
     "powersteer",

@@ -165,8 +165,9 @@ class SafetyOut(BaseModel):
     detail: str = Field(description="Human-readable detail of the cause.")
     since: float | None = Field(description="Wall-clock time of entry, s since the epoch.")
     entries: dict[str, int] = Field(description="Entries per cause since start.")
-    applied_at_tick: int | None = Field(None, description="E-stop only: the loop tick that took it (and wrote 0 N·m).")
-    applied_mono_s: float | None = Field(None, description="E-stop only: that moment on the machine's monotonic clock, s (time.monotonic()).")
+    applied_at_tick: int | None = Field(None, description="E-stop only: the loop tick that took it (its command is the safe state's).")
+    applied_mono_s: float | None = Field(None, description="E-stop only: when that tick had written its command to the drive, on the machine's monotonic clock, s (time.monotonic()); the answer is sent after it.")
+    sent_mono_s: float | None = Field(None, description="E-stop only: when the server sent it to the loop process, on the same clock, s.")
 
 
 class EventOut(BaseModel):

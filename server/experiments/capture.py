@@ -38,7 +38,7 @@ class CaptureService:
         self.buffer = CaptureBuffer(
             loop.telemetry, seconds, 1.0 / loop.period_s, self.session_dir,
             metadata={"backend": loop.backend_name, "session": self.session_dir.name},
-            max_post_s=max(post_s, 5.0),
+            max_post_s=max(post_s, 5.0), writer_process=True,
         )
         self._unsubscribe: Callable[[], None] | None = None
 

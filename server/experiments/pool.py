@@ -21,10 +21,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable
 
-from server.worker_exit import exit_with_parent
-
-WORKER_NICE = 10
-"""Added to the workers' nice value: below the server's threads, far below the loop (SCHED_FIFO)."""
+from server.worker_exit import become_background_worker
 
 
 class WorkerLost(RuntimeError):
@@ -32,14 +29,7 @@ class WorkerLost(RuntimeError):
 
 
 def _init_worker() -> None:
-    exit_with_parent()
-    try:
-        os.nice(WORKER_NICE)
-    except OSError:
-        pass
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(1, user_api="blas")
+    become_background_worker()
     import hwio.batch  # noqa: F401 - loads (or compiles) the kernels before the first job
 
 

@@ -538,7 +538,8 @@ class LoopClient:
 
     def estop(self, cause: str = "emergency stop") -> dict[str, Any]:
         """The safe state now (0 N·m from the next tick); the safety state as the loop acknowledged it."""
-        return self._estop_answer(self._submit(m.Estop(cause or "emergency stop"), withdrawable=False))
+        sent = time.monotonic()
+        return self._estop_answer(self._submit(m.Estop(cause or "emergency stop"), withdrawable=False), sent)
 
     async def estop_async(self, cause: str = "emergency stop") -> dict[str, Any]:
         """`estop` for an event loop: the same command, its acknowledgement awaited there.
@@ -546,18 +547,20 @@ class LoopClient:
         No hand-off to a worker thread: behind a busy thread pool that hand-off was most of the
         e-stop's time over REST (benchmarks/loop_under_load.py)."""
         body = m.Estop(cause or "emergency stop")
+        sent = time.monotonic()
         fut = self._send(body, CHANGE_TIMEOUT_S, withdrawable=False)
         try:
             ack = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), CHANGE_TIMEOUT_S + ACK_GRACE_S)
         except asyncio.TimeoutError:
             raise self._unanswered(body, fut, False, None) from None
-        return self._estop_answer(self._checked(ack))
+        return self._estop_answer(self._checked(ack), sent)
 
     @staticmethod
-    def _estop_answer(ack: m.Ack) -> dict[str, Any]:
-        # when: the loop's tick and its monotonic clock (the machine's CLOCK_MONOTONIC) as it took
-        # the e-stop; that same tick wrote 0 N·m to the drive
-        return {**ack.result, "applied_at_tick": ack.tick, "applied_mono_s": ack.mono_s}
+    def _estop_answer(ack: m.Ack, sent_mono_s: float) -> dict[str, Any]:
+        # when, on the machine's CLOCK_MONOTONIC: the server sent the e-stop to the loop; the loop's
+        # tick took it (that same tick wrote 0 N·m to the drive). A client that notes its own
+        # request start can tell the server's share of the latency from the loop's.
+        return {**ack.result, "applied_at_tick": ack.tick, "applied_mono_s": ack.mono_s, "sent_mono_s": sent_mono_s}
 
     def reset(self, who: str = "operator") -> dict[str, Any]:
         """Leave the safe state at the next tick; with the loop process dead, start a new one, latched.

@@ -126,9 +126,13 @@ class LoopEngine:
         if core.events.total != self._events_seen:
             self._events_seen = core.events.total
             self._dirty = True
+        return result
+
+    def publish_status_if_due(self) -> None:
+        """`publish_status` when something changed or every PUBLISH_EVERY_TICKS ticks. The loop
+        calls it after the tick's write (≈ 80 µs of dict and JSON work: not in the tick)."""
         if self._dirty or self._ticks % PUBLISH_EVERY_TICKS == 0:
             self.publish_status()
-        return result
 
     # --- commands --------------------------------------------------------------------------
 

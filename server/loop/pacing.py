@@ -5,7 +5,8 @@ the next deadline *skips* the missed cycles (counted) instead of bursting to cat
 pacer reports, per tick, its lateness (how long after the moment it should have started)
 and the cycles it missed; `controller.timing.LoopTiming` records them.
 
-    ClockPacer   deadlines every period: sleep until `spin_s` before, then spin
+    ClockPacer   deadlines every period: sleep (or idle: the loop applies commands in the
+                 wait, see server.loop.process) until `spin_s` before, then spin
     FreeRun      as fast as possible (simulated bike only: its time is simulated)
     FramePacer   the backend's read() waits for the sensor cycle (CAN): the frame wakes the
                  loop, lateness is the frame's age when the tick starts, a missed cycle is a
@@ -15,6 +16,7 @@ and the cycles it missed; `controller.timing.LoopTiming` records them.
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 
 class ClockPacer:
@@ -25,13 +27,18 @@ class ClockPacer:
         self.spin_s = spin_s
         self.next_deadline = time.perf_counter()
 
-    def wait(self) -> None:
+    def wait(self, idle: Callable[[float], None] | None = None) -> None:
+        """Until the deadline. The time before the last `spin_s` goes to `idle(s)` (default
+        `time.sleep`) in as many calls as it takes: an idle that returns early (it had a command
+        to apply) is called again with what is left. Then spin."""
         # Sleep most of the wait (yielding the core), then spin: waking from a sleep is late by
         # the kernel's timer slack and scheduling; the spin absorbs it.
         deadline = self.next_deadline
-        remaining = deadline - time.perf_counter()
-        if remaining > self.spin_s:
-            time.sleep(remaining - self.spin_s)
+        while (remaining := deadline - time.perf_counter()) > self.spin_s:
+            if idle is None:
+                time.sleep(remaining - self.spin_s)
+                break
+            idle(remaining - self.spin_s)
         while time.perf_counter() < deadline:
             pass
 
@@ -53,7 +60,8 @@ class FreeRun:
         self._yield_every = yield_every
         self._n = 0
 
-    def wait(self) -> None:
+    def wait(self, idle: Callable[[float], None] | None = None) -> None:
+        """No wait to idle in (`idle` unused): commands are taken at each tick's start."""
         self._n += 1
         if self._n % self._yield_every == 0:
             time.sleep(0)  # let the server's processes have the core now and then
@@ -65,7 +73,8 @@ class FreeRun:
 class FramePacer:
     """The backend's read() blocks until the next sensor cycle (or its watchdog): nothing to wait for here."""
 
-    def wait(self) -> None:
+    def wait(self, idle: Callable[[float], None] | None = None) -> None:
+        """Nothing: the wait is in the backend's read() (`idle` unused)."""
         return None
 
     def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> tuple[float, int]:

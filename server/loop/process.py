@@ -9,7 +9,11 @@ process inherits nothing from the server but that socket, and imports only what 
        an event and shows in the status), the collector frozen (or off) after start-up
     2. attach the shared memory, open the backend, build the tick (`LoopEngine`), say `Ready`
     3. loop: wait for the tick (clock deadline, free-running, or the sensor frame) → take the
-       waiting commands (at most a few per tick) → read → update → write → record the timing
+       waiting commands (at most a few per tick) → read → update → write → record the timing →
+       republish the status if due. Paced by the clock, the wait itself applies commands as
+       they arrive while `SLACK_BUDGET_S` of it is left, so a configuration change (≈ 0.35 ms
+       to unpickle and retune) is mostly done in the slack, not in front of a tick. An e-stop
+       is acknowledged after the write of the tick that applied it (0 N·m), with that moment.
     4. supervision: while the server is silent longer than `SupervisionPolicy.ramp_s` the
        assist ramps to zero; beyond `latch_s` the safe state latches (cause "supervisor"; the
        loop stays, latched, for the server to recover);
@@ -25,6 +29,7 @@ import ctypes.util
 import gc
 import math
 import os
+import select
 import signal
 import time
 from dataclasses import dataclass, field
@@ -44,6 +49,10 @@ from server.loop.shm import FRAME_ERROR, FRAME_EXTENDED, FRAME_TX, LoopShm, ShmL
 
 MAX_COMMANDS_PER_TICK = 8
 """A flood of commands cannot starve the tick: the rest wait for the next boundary."""
+SLACK_BUDGET_S = 0.0004
+"""Commands arriving in the wait before a tick are applied at once while this much of the wait
+is left (an accepted configuration: ≈ 0.14 ms to unpickle + ≈ 0.21 ms to retune on a quiet core);
+later ones at the tick's start, before its read."""
 PARENT_CHECK_EVERY_TICKS = 100
 """How often the loop checks that its parent still lives (besides the pipe's end-of-file)."""
 STOP_GRACE_S = 0.05
@@ -213,6 +222,27 @@ class _Supervision:
         self.client_heartbeat_at = self.last_message
         self.gone: str | None = None
         self.stop: str | None = None
+        self.unwritten: list[tuple[int, Any]] = []
+        """E-stops applied, acknowledged once a tick has written their 0 N·m: (seq, result)."""
+
+    def idle(self, timeout_s: float) -> None:
+        """The clock pacer's wait: commands applied as they arrive while more than
+        SLACK_BUDGET_S of it is left; returns early after applying some."""
+        if self.gone is None and timeout_s > SLACK_BUDGET_S:
+            # select, not Connection.poll: poll's timeout is rounded up to whole milliseconds
+            ready, _, _ = select.select([self.conn], [], [], timeout_s - SLACK_BUDGET_S)
+            if ready:
+                self.take_commands()
+        else:
+            time.sleep(timeout_s)
+
+    def acknowledge_written(self) -> None:
+        """After a tick's write: acknowledge the e-stops it applied, with its tick and this moment."""
+        if self.unwritten:
+            tick, now = self.engine.ticks - 1, time.monotonic()
+            for seq, result in self.unwritten:
+                self._send_ack(m.Ack(seq, tick, now, result=result))
+            self.unwritten.clear()
 
     def take_commands(self) -> None:
         """Apply up to MAX_COMMANDS_PER_TICK waiting messages; note EOF (the server is gone)."""
@@ -242,12 +272,19 @@ class _Supervision:
             ack = m.Ack(cmd.seq, engine.ticks, now, error=("expired", "arrived after its deadline; not applied"))
         else:
             try:
-                ack = m.Ack(cmd.seq, engine.ticks, now, result=engine.apply(cmd.body))
+                result = engine.apply(cmd.body)
+                if isinstance(cmd.body, m.Estop):
+                    self.unwritten.append((cmd.seq, result))
+                    return
+                ack = m.Ack(cmd.seq, engine.ticks, now, result=result)
             except (ValueError, TypeError) as exc:
                 ack = m.Ack(cmd.seq, engine.ticks, now, error=("invalid", str(exc)))
             except Exception as exc:  # noqa: BLE001 - reported, the loop goes on
                 engine.record("command_failed", type(cmd.body).__name__, repr(exc))
                 ack = m.Ack(cmd.seq, engine.ticks, now, error=("failed", repr(exc)))
+        self._send_ack(ack)
+
+    def _send_ack(self, ack: m.Ack) -> None:
         try:
             self.conn.send(ack)
         except (OSError, ValueError):
@@ -287,7 +324,7 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
             free = engine.free_run
             set_realtime(None if free else engine.scheduling.get("rt_priority"))  # never spin a core at RT priority
             pacer, prev_start = make_pacer(), None  # paced again: a fresh deadline grid, no catch-up burst
-        pacer.wait()
+        pacer.wait(sup.idle)
         start = perf()
         now = time.monotonic()
         sup.take_commands()
@@ -312,10 +349,12 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
         engine.update_and_write(sample, error, dt_s=dt, gap_s=gap, supervisor_age_s=now - sup.last_message,
                                 heartbeat_age_s=sup.heartbeat_age_s(now))
         end = perf()
+        sup.acknowledge_written()
         age = sample.age_s if sample is not None and math.isfinite(sample.age_s) else 0.0
         lateness, missed = pacer.account(woken, end, age, cycles)
         timing.record(woken, (woken - prev_start) if prev_start is not None else None, lateness, end - woken, missed,
                       latency_s=age + (end - woken))
         held = 1 + missed
         prev_start = woken
+        engine.publish_status_if_due()
 

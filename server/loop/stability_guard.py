@@ -31,7 +31,7 @@ from controller.assist import AssistConfig
 from controller.robustness import DEFAULT_ENVELOPE, FULL_SEARCH, GUARD_SEARCH, Envelope, RobustReport, SearchSettings, robust_stability
 from server.errors import Busy
 from server.loop.changes import GuardVerdict, guard, refusal
-from server.worker_exit import exit_with_parent
+from server.worker_exit import become_background_worker
 
 DEFAULT_CACHE_SIZE = 256
 """Verdicts kept (a verdict is ≈ 45 kB pickled: ≈ 12 MB at most)."""
@@ -42,12 +42,7 @@ DEFAULT_TIMEOUT_S = 20.0
 
 
 def _init_worker() -> None:
-    exit_with_parent()
-    # Small matrices: OpenBLAS threads only add overhead, and this process should take at most
-    # one of the machine's cores from the server and the loop.
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(1, user_api="blas")
+    become_background_worker()
 
 
 def _robust(cfg: AssistConfig, envelope: Envelope, settings: SearchSettings) -> RobustReport:

@@ -7,6 +7,14 @@ window has been written, copies the window out of the ring by index (the ring's 
 guarantee whole rows) and writes it as an MCAP file through the same `McapSink` as the run
 recording.
 
+Where: with `writer_process` (the server's capture service), in a worker process of its own
+at background priority. Encoding a capture is ≈ 0.3 s of Python per 11 000-row window (JSON per
+tick, an MCAP message each); in the server's thread it held the interpreter lock against the
+API, and every e-stop (a safe-state entry, so a capture) delayed the next e-stop over REST by
+up to 0.4 s (benchmarks/loop_under_load.py, 2026-12-21). A worker that dies or hangs does not
+lose the capture: the capture thread writes it itself. A file is written under a `.part` name
+and renamed when complete, so a capture file is whole or absent.
+
 Window of a trigger taken when `count` rows had been written: rows ``[count − pre, count + post)``
 with ``pre = round(seconds · sample_hz)`` and ``post = round(post_s · sample_hz)``; so a trigger
 raised right after tick k was written includes tick k as the last pre-trigger row. Rows the
@@ -16,10 +24,16 @@ ring no longer holds are left out (the file says the window is incomplete).
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
 import re
+import signal
 import threading
 import time
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +42,10 @@ import numpy as np
 
 from controller.telemetry import TelemetryRing
 from server.recording.mcap import McapSink
+from server.worker_exit import become_background_worker
+
+WRITER_TIMEOUT_S = 30.0
+"""Longest wait for the writer process's file, s (≈ 0.3 s of work; beyond: hung, written here)."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +56,19 @@ class _Trigger:
     cause: str
     post_rows: int
     wall_time_s: float
+
+
+def write_capture(path: Path, start_epoch_ns: int, metadata: dict[str, Any], trigger: _Trigger, rows: np.ndarray) -> Path:
+    """The capture file at `path`: its trigger event, then every row (written as `path`.part, renamed)."""
+    part = path.with_name(path.name + ".part")
+    sink = McapSink(part, start_epoch_ns, metadata)
+    try:
+        sink.event(trigger.t_s, "capture_trigger", trigger.cause, "", trigger.wall_time_s)
+        sink.ticks(rows)
+    finally:
+        sink.finish()
+    os.replace(part, path)
+    return path
 
 
 class CaptureBuffer:
@@ -52,6 +83,7 @@ class CaptureBuffer:
         max_post_s: longest post window a trigger may ask for, s (sizes the ring).
         start_epoch_ns: wall clock of t_s = 0, ns since the epoch (MCAP log times).
         poll_s: worker wake-up period, s.
+        writer_process: encode and write the files in a worker process (module docstring).
     """
 
     def __init__(
@@ -66,6 +98,7 @@ class CaptureBuffer:
         start_epoch_ns: int | None = None,
         poll_s: float = 0.05,
         max_pending: int = 32,
+        writer_process: bool = False,
     ) -> None:
         if seconds <= 0 or sample_hz <= 0 or max_post_s < 0:
             raise ValueError("seconds and sample_hz must be positive, max_post_s non-negative")
@@ -91,6 +124,11 @@ class CaptureBuffer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._seq = 0
+        self.writer_process = writer_process
+        self._writer: ProcessPoolExecutor | None = None
+        self._writer_pid: int | None = None
+        self.written_here = 0
+        """Captures the writer process failed to write (died, hung) that this thread wrote instead."""
 
     def trigger(self, t_s: float, cause: str, post_s: float = 1.0) -> bool:
         """Ask for the window around now (sample time `t_s`, s) to be saved once `post_s` s more
@@ -126,6 +164,9 @@ class CaptureBuffer:
             self._thread.join(timeout_s)
         else:
             self._save_ready(final=True)
+        if self._writer is not None:
+            self._writer.shutdown(wait=True, cancel_futures=True)
+            self._writer = None
         return list(self.saved)
 
     # --- worker --------------------------------------------------------------------------
@@ -177,11 +218,40 @@ class CaptureBuffer:
             "sample_hz": self.sample_hz,
             "complete_window": complete,
         }
-        sink = McapSink(path, self.start_epoch_ns, {**self.metadata, "capture": info})
-        try:
-            sink.event(trig.t_s, "capture_trigger", trig.cause, "", trig.wall_time_s)
-            for row in rows.tolist():  # Python floats: exact repr in the JSON
-                sink.tick(row)
-        finally:
-            sink.finish()
-        self.saved.append(path)
+        metadata = {**self.metadata, "capture": info}
+        self.saved.append(self._write_file(path, metadata, trig, rows))
+
+    def _write_file(self, path: Path, metadata: dict[str, Any], trig: _Trigger, rows: np.ndarray) -> Path:
+        if self.writer_process:
+            try:
+                writer, _ = self._writer_process()
+                return writer.submit(write_capture, path, self.start_epoch_ns, metadata, trig, rows).result(WRITER_TIMEOUT_S)
+            except (BrokenProcessPool, FutureTimeout) as exc:
+                # the worker died or hangs: a new one for the next capture, this one written here
+                self._end_writer()
+                self.written_here += 1
+                self.errors.append(f"capture writer process failed ({type(exc).__name__}); {path.name} written by the server")
+        return write_capture(path, self.start_epoch_ns, metadata, trig, rows)
+
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's PID (None before the first capture, or without `writer_process`)."""
+        return self._writer_pid
+
+    def _writer_process(self) -> tuple[ProcessPoolExecutor, int]:
+        """The writer process (started at the first capture) and its PID."""
+        if self._writer is None:
+            self._writer = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=become_background_worker)
+            self._writer_pid = self._writer.submit(os.getpid).result(WRITER_TIMEOUT_S)
+        assert self._writer_pid is not None
+        return self._writer, self._writer_pid
+
+    def _end_writer(self) -> None:
+        writer, pid, self._writer, self._writer_pid = self._writer, self._writer_pid, None, None
+        if writer is not None:
+            writer.shutdown(wait=False, cancel_futures=True)
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGKILL)  # a hung writer would keep the pool's shutdown waiting
+            except OSError:
+                pass

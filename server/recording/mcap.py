@@ -138,12 +138,19 @@ _TICK_FORMAT = "{" + ",".join(key + "%r" for key in _TICK_KEYS) + "}"
 
 
 def encode_ticks(rows: np.ndarray) -> list[bytes]:
-    """`encode_tick` of every row of a (n, len(FIELDS)) float array, the same bytes, ≈ 3× faster:
-    a row with only finite values is one %-format (``%r`` of a float is its repr); the others
-    take `encode_tick`'s path."""
+    """`encode_tick` of every row of a (n, len(FIELDS)) float array, the same bytes, ≈ 3–10× faster:
+    each row is one %-format (``%r`` of a float is its repr); in a row with NaN/±inf the tokens
+    ``nan``/``inf``/``-inf`` (each right after a key's colon) become ``null``. A capture of a
+    safe-state entry is 11 000 such rows, encoded beside the API under one interpreter lock."""
     finite = np.isfinite(rows).all(axis=1).tolist()
     fmt = _TICK_FORMAT
-    return [(fmt % tuple(row)).encode() if ok else encode_tick(row) for row, ok in zip(rows.tolist(), finite)]
+    out = []
+    for row, ok in zip(rows.tolist(), finite):
+        text = fmt % tuple(row)
+        if not ok:
+            text = text.replace(":nan", ":null").replace(":inf", ":null").replace(":-inf", ":null")
+        out.append(text.encode())
+    return out
 
 
 def decode_tick(data: bytes) -> tuple[float, ...]:

@@ -251,9 +251,14 @@ def test_estop_cuts_to_zero_then_reset(sim_server: LiveServer) -> None:
     runner = sim_server.loop
     _wait_ticks(sim_server, 200)
     start = runner.telemetry.count
+    t0 = time.monotonic()
     r = c.post("/api/estop", json={"cause": "test estop"})
+    t1 = time.monotonic()
     assert r.status_code == 200
     assert r.json()["safe_state"] is True and r.json()["cause"] == "estop"
+    # when, on this machine's monotonic clock: sent by the server, then taken by a loop tick, both
+    # within the request (server, loop and this test share CLOCK_MONOTONIC)
+    assert t0 <= r.json()["sent_mono_s"] <= r.json()["applied_mono_s"] <= t1
     _wait_ticks(sim_server, 120)
     w = runner.telemetry.since(start - 10)
     assert w is not None

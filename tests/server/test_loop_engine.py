@@ -52,6 +52,7 @@ def _tick(eng: LoopEngine, n: int) -> list[float]:
     for _ in range(n):
         sample, error = eng.read()
         result = eng.update_and_write(sample, error, dt_s=PERIOD_S, gap_s=None, supervisor_age_s=None, heartbeat_age_s=None)
+        eng.publish_status_if_due()  # as the loop process does after each tick's write
         applied.append(result.applied_nm)
     return applied
 

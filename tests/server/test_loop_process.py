@@ -51,6 +51,26 @@ def _ticks(client: LoopClient, n: int, timeout_s: float = 20.0) -> None:
     wait_for(lambda: client.telemetry.count >= target, timeout_s, f"{n} ticks")
 
 
+def test_an_estop_is_answered_after_the_tick_that_applied_it(loop: LoopClient) -> None:
+    """The answer names the tick that took the e-stop and comes once that tick has written: its
+    telemetry row (row index = tick index for the loop's own ring) is already there, the first
+    in the safe state; the moments are ordered sent ≤ applied ≤ answered."""
+    for _ in range(5):
+        _ticks(loop, 50)
+        before = loop.telemetry.count
+        answer = loop.estop("test")
+        answered = time.monotonic()
+        count = loop.telemetry.count
+        tick = answer["applied_at_tick"]
+        assert before <= tick < count  # that tick's row was written before the answer
+        w = loop.telemetry.since(before)
+        assert w is not None
+        safe = w.data["safe_state"][: count - before]
+        assert int(np.argmax(safe > 0.5)) + w.first_index == tick and safe[tick - w.first_index :].all()
+        assert answer["sent_mono_s"] <= answer["applied_mono_s"] <= answered
+        assert loop.reset()["safe_state"] is False
+
+
 def test_free_run_and_paced_give_identical_numbers() -> None:
     n = 600
     data = {}

@@ -341,6 +341,78 @@ def test_capture_buffer_saves_the_window_after_the_post_time(tmp_path: Path) -> 
     assert second.metadata["powersteer.run"]["capture"]["complete_window"] is False
 
 
+def _filled_ring(n: int) -> TelemetryRing:
+    ring = TelemetryRing(4096)
+    for i in range(n):
+        ring.append(make_row(i))
+    return ring
+
+
+def test_capture_writer_process_writes_the_same_window(tmp_path: Path) -> None:
+    """The server's setting: a real worker process encodes the file; the rows are the ring's, exactly,
+    and no `.part` file is left."""
+    ring = _filled_ring(1500)
+    buf = CaptureBuffer(ring, 0.5, 1000.0, tmp_path, max_post_s=1.0, poll_s=0.005, writer_process=True)
+    buf.start()
+    try:
+        assert buf.trigger(1.499, "estop", post_s=0.2)
+        for i in range(1500, 1700):
+            ring.append(make_row(i))
+        assert buf.wait_idle(60.0)
+        pid = buf.writer_pid
+        assert pid is not None and pid != os.getpid()
+    finally:
+        saved = buf.close()
+    assert buf.written_here == 0 and buf.lost_count == 0 and buf.errors == []
+    got = read_mcap(saved[0])
+    assert got.complete and got.metadata["powersteer.run"]["capture"]["complete_window"]
+    np.testing.assert_array_equal(got.rows, _expected(1700)[1000:1700])
+    assert [p.name for p in tmp_path.iterdir()] == [saved[0].name]
+    _wait(lambda: not _alive(pid), 10.0)  # close() ended the writer
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.parametrize("fault", ["SIGKILL", "SIGSTOP"])
+def test_a_dead_or_hung_capture_writer_loses_nothing(tmp_path: Path, fault: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The writer process killed, or stopped (it would never answer), before a capture: the capture
+    thread writes that capture itself (counted), and the next capture has a new writer process."""
+    import server.recording.capture as capture_module
+
+    monkeypatch.setattr(capture_module, "WRITER_TIMEOUT_S", 3.0)
+    ring = _filled_ring(1200)
+    buf = CaptureBuffer(ring, 0.5, 1000.0, tmp_path, max_post_s=1.0, poll_s=0.005, writer_process=True)
+    buf.start()
+    try:
+        assert buf.trigger(1.199, "first", post_s=0.0)
+        assert buf.wait_idle(60.0)
+        pid = buf.writer_pid
+        assert pid is not None
+        os.kill(pid, getattr(signal, fault))
+        if fault == "SIGKILL":
+            _wait(lambda: not _alive(pid), 5.0)
+        assert buf.trigger(1.199, "second", post_s=0.0)
+        assert buf.wait_idle(60.0)
+        assert buf.trigger(1.199, "third", post_s=0.0)
+        assert buf.wait_idle(60.0)
+        new_pid = buf.writer_pid
+    finally:
+        saved = buf.close()
+    assert len(saved) == 3 and buf.lost_count == 0 and buf.written_here == 1, buf.errors
+    assert new_pid is not None and new_pid != pid
+    _wait(lambda: not _alive(pid), 5.0)  # the hung writer was killed, not left behind
+    for path in saved:
+        np.testing.assert_array_equal(read_mcap(path).rows, _expected(1200)[700:1200])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in saved)
+
+
 def test_capture_buffer_clips_to_available_history(tmp_path: Path) -> None:
     ring = TelemetryRing(1024)
     buf = CaptureBuffer(ring, 1.0, 100.0, tmp_path, max_post_s=0.5)

@@ -18,6 +18,7 @@ from controller.assist import AssistConfig, AssistMode
 from server.errors import Busy, Unstable
 from server.loop import stability_guard as sg
 from server.loop.changes import guard
+from server.worker_exit import WORKER_NICE
 from tests.server.conftest import start_server, test_settings
 from tests.server.processes import alive, wait_for
 
@@ -84,6 +85,8 @@ def test_worker_process_judges_and_a_killed_worker_is_replaced() -> None:
         assert verdict.stable and service.computed == 1
         pid = service.worker_pid()
         assert pid is not None and pid != os.getpid() and alive(pid)
+        # below the server's priority: its verdicts must not take the core from the request path
+        assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICE)
         os.kill(pid, signal.SIGKILL)
         wait_for(lambda: not alive(pid), 5.0, "the killed worker gone")
         # the next analysis: refused Busy (the pool found broken) or served by the new worker
