@@ -199,18 +199,21 @@ class PointMargin:
         }
 
 
-def _least_stable(eig: np.ndarray, dt_s: float) -> tuple[float, complex, int]:
+def _least_stable(eig: np.ndarray, dt_s: float, drift_is_unstable: bool = True) -> tuple[float, complex, int]:
     """(σ 1/s, the pole, rigid-body poles) of the discrete poles `eig`, the rigid-body mode excluded.
 
     One pole at z = 1 is the bar's free rotation (it neither grows nor decays: no restoring
-    torque); a second one is a drift that grows with time, so then σ is at most 0.
+    torque); a second one is a drift that grows with time, so then σ is at most 0 — for the
+    assisted loop. The margin's reference decay rates (the controller's filters, the unassisted
+    plant) pass `drift_is_unstable=False`: they divide, and a reference of 0 would make the
+    margin a division by zero instead of a comparison of how the rest decays.
     """
     rigid = np.abs(eig - 1.0) < RIGID_MODE_TOL
     rest = eig[~rigid]
     worst = complex(rest[int(np.argmax(np.abs(rest)))])
     sigma = -math.log(abs(worst)) / dt_s
     n_rigid = int(rigid.sum())
-    if n_rigid > 1:
+    if n_rigid > 1 and drift_is_unstable:
         sigma = min(sigma, 0.0)
     return sigma, worst, n_rigid
 
@@ -230,7 +233,7 @@ class LoopFamily:
         }
         # the controller's own filters: half of the assist-off loop's poles, the same at every point
         self._filter_decay = {
-            spring: _least_stable(np.linalg.eigvals(ss[0]), cfg.dt_s)[0]
+            spring: _least_stable(np.linalg.eigvals(ss[0]), cfg.dt_s, drift_is_unstable=False)[0]
             for (spring, ss), cfg in zip(self._controllers.items(), self._configs.values())
         }
         self.evaluations = 0
@@ -253,7 +256,7 @@ class LoopFamily:
         Ap[3, 2] -= stiffness / plant.loaded.inertia_kgm2
         Ap[3, 3] -= damping / plant.loaded.inertia_kgm2
         # the ZOH plant's poles are exp(λ·T) of the continuous ones: no matrix exponential needed
-        sigma_plant, _, _ = _least_stable(np.exp(np.linalg.eigvals(Ap) * cfg.dt_s), cfg.dt_s)
+        sigma_plant, _, _ = _least_stable(np.exp(np.linalg.eigvals(Ap) * cfg.dt_s), cfg.dt_s, drift_is_unstable=False)
         sigma_off = min(sigma_plant, self._filter_decay[point.spring])
         s = complex(math.log(abs(worst)), math.atan2(worst.imag, worst.real)) / cfg.dt_s
         wn = abs(s)

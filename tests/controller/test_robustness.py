@@ -209,3 +209,6 @@ def test_one_rigid_body_pole_is_left_out_and_a_second_one_is_a_drift() -> None:
     assert rigid == 2 and worst == 0.9 and sigma == 0.0
     sigma, _, rigid = _least_stable(np.array([1.0, 1.0, 1.01]), dt)  # growing already: stays negative
     assert rigid == 2 and sigma == pytest.approx(-math.log(1.01) / dt)
+    # a reference decay rate (a denominator of the margin): the drift rule is off, the rest decides
+    sigma, worst, rigid = _least_stable(np.array([1.0, 1.0 + 1e-12, 0.9]), dt, drift_is_unstable=False)
+    assert rigid == 2 and worst == 0.9 and sigma == pytest.approx(-math.log(0.9) / dt)
