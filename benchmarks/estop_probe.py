@@ -6,7 +6,9 @@
 and a non-zero assist torque appears), wait a random 0.1…0.3 s (so the e-stops fall at every
 phase of the tick), note the loop's tick count (shared memory), then POST /api/estop and, while
 that request runs, watch the telemetry ring (every ~0.1 ms) for the first row with safe_state 1
-and assist torque exactly 0 N·m. Per e-stop, on this machine's CLOCK_MONOTONIC:
+and assist torque exactly 0 N·m. The e-stop goes over a raw kept-alive socket (benchmarks/http_floor.py
+`RawHttp`), its start the moment its bytes are written: httpx's own client work (≈ 1–2 ms a request
+on this VM) is not the server's. Per e-stop, on this machine's CLOCK_MONOTONIC:
 
     applied_s   request start → the tick that took the e-stop had written 0 N·m to the drive (the
                 answer's applied_mono_s: the loop acknowledges an e-stop after that write)
@@ -37,6 +39,7 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.http_floor import RawHttp  # noqa: E402
 from controller.telemetry import COLUMN, TelemetryRing  # noqa: E402
 from server.loop import shm as shm_words  # noqa: E402
 from server.loop.shm import LoopShm, ShmLayout  # noqa: E402
@@ -104,6 +107,8 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str,
     out: dict[str, list[Any]] = {k: [] for k in ("applied_s", "sent_s", "row_seen_s", "answer_s", "ticks", "row_is_applying_tick", "cause")}
     failures: list[str] = []
     try:
+        host_port = httpx.URL(url)
+        raw = RawHttp(host_port.host, host_port.port or 80, {"Authorization": f"Bearer {token}"})
         with httpx.Client(base_url=url, timeout=30.0, headers={"Authorization": f"Bearer {token}"}) as http:
             ring = shm.telemetry
             offset = row_offset(shm)
@@ -114,13 +119,11 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str,
                 ticks0 = int(shm.live[shm_words.W_TICKS])
                 watch = RowWatch(ring, row0, lambda safe, assist: safe >= 0.5 and assist == 0.0)
                 watch.start()
-                t0 = time.monotonic()
-                response = http.post("/api/estop", json={"cause": "benchmark e-stop"})
-                t_answer = time.monotonic()
+                t0, t_answer, status, body = raw.request("POST", "/api/estop", {"cause": "benchmark e-stop"})
                 watch.join()
-                body = response.json() if response.status_code == 200 else {}
-                if response.status_code != 200 or body.get("applied_mono_s") is None or watch.index is None:
-                    failures.append(f"status {response.status_code}, body {body}, row seen {watch.index}")
+                body = body if status == 200 and isinstance(body, dict) else {}
+                if status != 200 or body.get("applied_mono_s") is None or watch.index is None:
+                    failures.append(f"status {status}, body {body}, row seen {watch.index}")
                     continue
                 tick = int(body["applied_at_tick"])
                 out["applied_s"].append(float(body["applied_mono_s"]) - t0)
@@ -131,6 +134,7 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str,
                 out["row_is_applying_tick"].append(watch.index == offset + tick)
                 out["cause"].append(body.get("cause"))
             assisting(http, ring)
+        raw.close()
     finally:
         shm.close()
     return {**out, "failures": failures, "poll_s": POLL_S}

@@ -13,6 +13,8 @@ which the stability guard accepts). Parts, in this order:
 1. Machine probes (benchmarks/pacing_probe.py): a bare sleep+spin 1 kHz loop (the loop's own
    ClockPacer, an empty tick) in a fresh process with normal scheduling, and the same under
    SCHED_FIFO 50 — before the variants and again at the end (the machine's tail changes by the hour).
+   Beside them the HTTP floor (benchmarks/http_floor.py): a bare FastAPI POST over a raw socket,
+   what any request costs here before powersteer code runs — the e-stop over REST's floor.
 2. Variants, each a fresh server under the load for --seconds, measured from a timing reset
    (POST /api/status/timing/reset) after the view clients settled: default (what ships:
    SCHED_FIFO 50 where permitted, memory locked, collector frozen, 200 µs spin), no_rt (--no-rt),
@@ -61,6 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import supervision  # noqa: E402
 from benchmarks.common import REPO, Bar, cpu_times, finish, now_utc, parser, steal_fraction  # noqa: E402
+from benchmarks import http_floor  # noqa: E402
 from benchmarks.pacing_probe import PERIOD_S, summarise  # noqa: E402
 from benchmarks.serve_load import LoadSpec, ServerProcess, become_subreaper, live_mark, offered_load, sim_over_wall  # noqa: E402
 
@@ -189,6 +192,11 @@ def _dist(values: list[float], scale: float = 1.0) -> dict[str, Any]:
     a = np.asarray(values) * scale
     return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
             "min": float(a.min())}
+
+
+def _print_floor(when: str, floor: dict[str, Any]) -> None:
+    print(f"http floor {when:6s} bare FastAPI POST, raw socket: p50 {floor['p50_ms']:.2f} p99 {floor['p99_ms']:.2f} "
+          f"max {floor['max_ms']:.2f} ms (×{floor['count']}, benchmarks/http_floor.py)", flush=True)
 
 
 def estops_under_load(server: ServerProcess, count: int, spec: LoadSpec) -> dict[str, Any]:
@@ -365,6 +373,8 @@ def main() -> int:
                       flush=True)
 
         probes("before")
+        figures["http_floor"] = {"before": http_floor.measure(20 if args.smoke else 200)}
+        _print_floor("before", figures["http_floor"]["before"])
         for name in names:
             figures["variants"][name] = run_variant(name, variant_args(name, loop_cpu), spec, tmp)
             _print_variant(name, figures["variants"][name])
@@ -385,6 +395,8 @@ def main() -> int:
         if args.supervision > 0:
             figures["server_killed"] = servers_killed(args.supervision, tmp)
         probes("after")
+        figures["http_floor"]["after"] = http_floor.measure(20 if args.smoke else 200)
+        _print_floor("after", figures["http_floor"]["after"])
         figures["probe_pooled"] = {kind: pooled_probe(paths) for kind, paths in raws.items()}
 
     bars, rule = judge(figures, names, args)
