@@ -107,7 +107,8 @@ def _change_window(live: LiveServer, changes: dict[str, Any]) -> tuple[Any, int,
 def _safety_report(live: LiveServer) -> dict[str, Any]:
     """What a test failing on an unexpected safe state prints: the latch and the loop's last events."""
     status = live.client.get("/api/status").json()
-    return {"safety": status["safety"], "events": status["events"][-6:]}
+    safety_events = [e for e in status["events"] if e["kind"].startswith("safe_state")]
+    return {"safety": status["safety"], "safety_events": safety_events[-4:], "events": status["events"][-4:]}
 
 
 def test_change_of_omega_c_keeps_assist_torque_continuous(sim_server: LiveServer) -> None:
@@ -305,8 +306,16 @@ def test_status_body(sim_server: LiveServer) -> None:
     assert s["sensor_gaps"]["latched"] == 0
 
 
+def _analyse_only(c: Any) -> None:
+    """E-stop first: a test that only analyses the paper's DOB must not run it on the sim bike.
+    Against the stuck tyre it oscillates, and the motion outlasts the next test's reset (the
+    oscillation monitor latched the next test's configuration when a slow CI run gave it seconds)."""
+    assert c.post("/api/estop", json={"cause": "analysis only"}).status_code == 200
+
+
 def test_analysis_endpoints(sim_server: LiveServer) -> None:
     c = sim_server.client
+    _analyse_only(c)
     assert c.patch("/api/config", json={**PAPER_DOB, "force": True}).status_code == 200
     fr = c.get("/api/analysis/frequency-response", params={"n": 50, "f_min_hz": 0.05, "f_max_hz": 50}).json()
     assert len(fr["f_hz"]) == 50
@@ -363,9 +372,9 @@ def test_requests_are_served_while_the_loop_ticks_on(sim_server: LiveServer) -> 
     assert counts["n"] > 20
     _wait_ticks(sim_server, 10)
     assert sim_server.loop.telemetry.count > ticks_before
-    status = c.get("/api/status").json()
-    assert status["safety"]["safe_state"] is False, status["events"][-5:]
-    assert status["safety"]["entries"] == entries_before, status["events"][-5:]
+    report = _safety_report(sim_server)
+    assert report["safety"]["safe_state"] is False, report
+    assert report["safety"]["entries"] == entries_before, report
 
 
 def test_target_handlebar_is_the_assist_level(sim_server: LiveServer) -> None:
@@ -374,6 +383,7 @@ def test_target_handlebar_is_the_assist_level(sim_server: LiveServer) -> None:
     DOB is stable against the stuck tyre where the paper's J_R is not."""
     c = sim_server.client
     params = {"n": 20, "f_min_hz": 0.5, "f_max_hz": 5}
+    _analyse_only(c)
     assert c.patch("/api/config", json={**PAPER_DOB, "force": True}).status_code == 200
     assert c.get("/api/config").json()["target_inertia_kgm2"] == TABLE_I_IDEAL.inertia_kgm2
     assert c.get("/api/analysis/stability").json()["against_contact"]["stable"] is False
