@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from concurrent.futures import Future
 from pathlib import Path
 
@@ -100,6 +101,20 @@ def _client(tmp_path: Path, config: AssistConfig, limits: LimiterConfig) -> Loop
     return client
 
 
+def _stalled(client: LoopClient, quiet_s: float, timeout_s: float = 10.0) -> None:
+    """Return once the loop has written no telemetry row for `quiet_s` (it is stuck in a read)."""
+    deadline = time.monotonic() + timeout_s
+    last, since = client.telemetry.count, time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(0.002)
+        count = client.telemetry.count
+        if count != last:
+            last, since = count, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+    raise AssertionError("the loop did not stall")
+
+
 def test_a_change_that_timed_out_is_never_applied_late(tmp_path: Path) -> None:
     """The command carries a deadline: a loop that takes it later (here: stalled 0.5 s in read())
     answers "expired" and changes nothing, so the refusal the caller got is true."""
@@ -108,6 +123,9 @@ def test_a_change_that_timed_out_is_never_applied_late(tmp_path: Path) -> None:
         wait_for(lambda: client.telemetry.count > 100, 10.0, "ticking")
         before = client.config_snapshot()
         client.request_sim_change({"stall_read_s": 0.5})  # the next read() hangs, like a stuck adapter
+        # The loop takes commands in its wait before a tick too: send the change only once the
+        # stall has begun (no new row for 50 ms), or the loop may apply it before its next read.
+        _stalled(client, quiet_s=0.05)
         with pytest.raises(LoopUnavailable) as refused:
             client.request_config_change({"torque_limit_nm": 2.0}, timeout_s=0.1)
         assert "nothing was changed" in str(refused.value.detail)
