@@ -166,7 +166,7 @@ class CaptureBuffer:
             self._save_ready(final=True)
         if self._writer is not None:
             self._writer.shutdown(wait=True, cancel_futures=True)
-            self._writer = None
+            self._writer = self._writer_pid = None
         return list(self.saved)
 
     # --- worker --------------------------------------------------------------------------
@@ -224,8 +224,7 @@ class CaptureBuffer:
     def _write_file(self, path: Path, metadata: dict[str, Any], trig: _Trigger, rows: np.ndarray) -> Path:
         if self.writer_process:
             try:
-                writer, _ = self._writer_process()
-                return writer.submit(write_capture, path, self.start_epoch_ns, metadata, trig, rows).result(WRITER_TIMEOUT_S)
+                return self._writer_process().submit(write_capture, path, self.start_epoch_ns, metadata, trig, rows).result(WRITER_TIMEOUT_S)
             except (BrokenProcessPool, FutureTimeout) as exc:
                 # the worker died or hangs: a new one for the next capture, this one written here
                 self._end_writer()
@@ -238,13 +237,12 @@ class CaptureBuffer:
         """The writer process's PID (None before the first capture, or without `writer_process`)."""
         return self._writer_pid
 
-    def _writer_process(self) -> tuple[ProcessPoolExecutor, int]:
-        """The writer process (started at the first capture) and its PID."""
+    def _writer_process(self) -> ProcessPoolExecutor:
+        """The writer process, started at the first capture (its PID noted, to kill it if it hangs)."""
         if self._writer is None:
             self._writer = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=become_background_worker)
             self._writer_pid = self._writer.submit(os.getpid).result(WRITER_TIMEOUT_S)
-        assert self._writer_pid is not None
-        return self._writer, self._writer_pid
+        return self._writer
 
     def _end_writer(self) -> None:
         writer, pid, self._writer, self._writer_pid = self._writer, self._writer_pid, None, None

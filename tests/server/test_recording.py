@@ -24,6 +24,7 @@ from server.recording.capture import CaptureBuffer
 from server.recording.csv_file import export_csv, read_csv_rows
 from server.recording.mcap import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC, read_mcap, read_mcap_rows
 from server.recording.recorder import Recorder, RecorderError
+from tests.server.processes import alive
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -368,16 +369,7 @@ def test_capture_writer_process_writes_the_same_window(tmp_path: Path) -> None:
     assert got.complete and got.metadata["powersteer.run"]["capture"]["complete_window"]
     np.testing.assert_array_equal(got.rows, _expected(1700)[1000:1700])
     assert [p.name for p in tmp_path.iterdir()] == [saved[0].name]
-    _wait(lambda: not _alive(pid), 10.0)  # close() ended the writer
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    _wait(lambda: not alive(pid), 10.0)  # close() ended the writer
 
 
 @pytest.mark.parametrize("fault", ["SIGKILL", "SIGSTOP"])
@@ -397,7 +389,7 @@ def test_a_dead_or_hung_capture_writer_loses_nothing(tmp_path: Path, fault: str,
         assert pid is not None
         os.kill(pid, getattr(signal, fault))
         if fault == "SIGKILL":
-            _wait(lambda: not _alive(pid), 5.0)
+            _wait(lambda: not alive(pid), 5.0)
         assert buf.trigger(1.199, "second", post_s=0.0)
         assert buf.wait_idle(60.0)
         assert buf.trigger(1.199, "third", post_s=0.0)
@@ -407,7 +399,7 @@ def test_a_dead_or_hung_capture_writer_loses_nothing(tmp_path: Path, fault: str,
         saved = buf.close()
     assert len(saved) == 3 and buf.lost_count == 0 and buf.written_here == 1, buf.errors
     assert new_pid is not None and new_pid != pid
-    _wait(lambda: not _alive(pid), 5.0)  # the hung writer was killed, not left behind
+    _wait(lambda: not alive(pid), 5.0)  # the hung writer was killed, not left behind
     for path in saved:
         np.testing.assert_array_equal(read_mcap(path).rows, _expected(1200)[700:1200])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in saved)
