@@ -1,17 +1,22 @@
 """E-stop latency, from a process of its own beside the loaded server.
 
     python -m benchmarks.estop_probe --url http://127.0.0.1:PORT --token T --shm powersteer-PID-HEX --count 100
+                                     [--estop-url http://127.0.0.1:EPORT/api/estop]
 
 `count` times: make sure the loop assists (POST /api/reset until a telemetry row with safe_state 0
 and a non-zero assist torque appears), wait a random 0.1…0.3 s (so the e-stops fall at every
-phase of the tick), note the loop's tick count (shared memory), then POST /api/estop and, while
+phase of the tick), note the loop's tick count (shared memory), then POST the e-stop — to the REST
+server's /api/estop, or with --estop-url to the e-stop port (server/api/estop_port.py) — and, while
 that request runs, watch the telemetry ring (every ~0.1 ms) for the first row with safe_state 1
 and assist torque exactly 0 N·m. The e-stop goes over a raw kept-alive socket (benchmarks/http_floor.py
 `RawHttp`), its start the moment its bytes are written: httpx's own client work (≈ 1–2 ms a request
 on this VM) is not the server's. Per e-stop, on this machine's CLOCK_MONOTONIC:
 
-    applied_s   request start → the tick that took the e-stop had written 0 N·m to the drive (the
-                answer's applied_mono_s: the loop acknowledges an e-stop after that write)
+    applied_s   request start → 0 N·m was written to the drive (the answer's applied_mono_s: the
+                loop acknowledges an e-stop after that write)
+    sent_s      request start → the e-stop left HTTP: the REST server sent it to the loop
+                (sent_mono_s), or the e-stop port had the request and wrote it to the wire
+                (received_mono_s)
     row_seen_s  request start → this process saw that tick's telemetry row (an upper bound: it
                 includes the ring poll interval and this process's scheduling)
     answer_s    request start → the HTTP answer arrived
@@ -101,14 +106,14 @@ def row_offset(shm: LoopShm, reads: int = 200) -> int:
     return best
 
 
-def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str, Any]:
+def run(url: str, token: str, shm_name: str, count: int, seed: int, estop_url: str | None = None) -> dict[str, Any]:
     shm = LoopShm.attach(shm_name, ShmLayout(), 1e-3)
     rng = random.Random(seed)
     out: dict[str, list[Any]] = {k: [] for k in ("applied_s", "sent_s", "row_seen_s", "answer_s", "ticks", "row_is_applying_tick", "cause")}
     failures: list[str] = []
     try:
-        host_port = httpx.URL(url)
-        raw = RawHttp(host_port.host, host_port.port or 80, {"Authorization": f"Bearer {token}"})
+        target = httpx.URL(estop_url or f"{url.rstrip('/')}/api/estop")
+        raw = RawHttp(target.host, target.port or 80, {"Authorization": f"Bearer {token}"})
         with httpx.Client(base_url=url, timeout=30.0, headers={"Authorization": f"Bearer {token}"}) as http:
             ring = shm.telemetry
             offset = row_offset(shm)
@@ -119,7 +124,7 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str,
                 ticks0 = int(shm.live[shm_words.W_TICKS])
                 watch = RowWatch(ring, row0, lambda safe, assist: safe >= 0.5 and assist == 0.0)
                 watch.start()
-                t0, t_answer, status, body = raw.request("POST", "/api/estop", {"cause": "benchmark e-stop"})
+                t0, t_answer, status, body = raw.request("POST", target.path, {"cause": "benchmark e-stop"})
                 watch.join()
                 body = body if status == 200 and isinstance(body, dict) else {}
                 if status != 200 or body.get("applied_mono_s") is None or watch.index is None:
@@ -127,7 +132,7 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int) -> dict[str,
                     continue
                 tick = int(body["applied_at_tick"])
                 out["applied_s"].append(float(body["applied_mono_s"]) - t0)
-                out["sent_s"].append(float(body["sent_mono_s"]) - t0)
+                out["sent_s"].append(float(body.get("sent_mono_s", body.get("received_mono_s"))) - t0)
                 out["row_seen_s"].append(watch.seen_mono_s - t0)
                 out["answer_s"].append(t_answer - t0)
                 out["ticks"].append(tick - ticks0)
@@ -147,8 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shm", required=True, help="the loop's shared-memory segment name (in /dev/shm)")
     ap.add_argument("--count", type=int, default=100)
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--estop-url", default=None, help="the e-stop port's URL (default: the REST server's /api/estop)")
     args = ap.parse_args(argv)
-    print(json.dumps(run(args.url, args.token, args.shm, args.count, args.seed)))
+    print(json.dumps(run(args.url, args.token, args.shm, args.count, args.seed, args.estop_url)))
     return 0
 
 

@@ -23,7 +23,8 @@ which the stability guard accepts). Parts, in this order:
    since the reset, ~1 % histogram bins) and the loop's live words in shared memory.
 3. On one more default server: --rate-high requests/s for --high-seconds (simulated time / wall
    time), then --estops e-stops + resets under the 50 requests/s load from a separate process
-   (benchmarks/estop_probe.py), then, unloaded, --supervision × (SIGSTOP the server → the loop
+   (benchmarks/estop_probe.py), first to the e-stop port (server/api/estop_port.py: the e-stop
+   beside the loop, not through the server), then as many through the REST server, then, unloaded, --supervision × (SIGSTOP the server → the loop
    ramps its assist down, then latches; SIGKILL the loop process → /healthz 503, then its restart)
    (benchmarks/supervision.py).
    Beside it, --estops e-stops through LoopClient directly in this process (no HTTP, no load): the
@@ -33,15 +34,17 @@ which the stability guard accepts). Parts, in this order:
 Definitions (controller/timing.py, server/loop/pacing.py): lateness = tick start − its deadline;
 a late tick starts more than one period (1 ms) after its deadline; an overrun is a tick that ended
 after the next deadline (the pacer then skips the missed cycles, counted as missed cycles); the
-simulated bike advances one period per tick, so simulated time / wall time = 1 − missed cycles
-per deadline. Clock: CLOCK_MONOTONIC throughout (the loop's perf_counter and monotonic, this
+simulated bike lives through the missed periods with the command held (up to 4 at once, the gap
+policy's hold: a real bike's time runs on while its controller is late), so simulated time / wall
+time falls below 1 only by the periods dropped beyond that bound. Clock: CLOCK_MONOTONIC throughout (the loop's perf_counter and monotonic, this
 process's, the e-stop acknowledgement's applied_mono_s).
 
 The bars (issue 11): with the default variant under the load, lateness p99 ≤ 100 µs and overruns
 ≤ 0.1 % of ticks when the bare probe's p99 (normal scheduling, before and after pooled) is ≤ 200 µs;
 on a noisier day late ticks no more than 1.5× the probe's (as fractions of ticks) — the run states
-which rule applied and why. At 150 requests/s |sim/wall − 1| ≤ 0.001. E-stop request → the tick
-that wrote 0 N·m: p99 ≤ 2 ms, and within 2 ticks (p99). Server killed or hung → the loop in the
+which rule applied and why. At 150 requests/s |sim/wall − 1| ≤ 0.001. E-stop request (to the
+e-stop port) → 0 N·m written: p99 ≤ 2 ms, and within 2 ticks (p99); through the REST server it is
+reported beside. Server killed or hung → the loop in the
 safe state (killed) or ramping its assist down (hung: SIGSTOP) within 100 ms; loop killed → /healthz
 503 within 100 ms (the worst of the repeats).
 """
@@ -199,14 +202,16 @@ def _print_floor(when: str, floor: dict[str, Any]) -> None:
           f"max {floor['max_ms']:.2f} ms (×{floor['count']}, benchmarks/http_floor.py)", flush=True)
 
 
-def estops_under_load(server: ServerProcess, count: int, spec: LoadSpec) -> dict[str, Any]:
-    """`count` e-stops + resets from benchmarks/estop_probe.py while `spec`'s load runs; ms and ticks."""
+def estops_under_load(server: ServerProcess, count: int, spec: LoadSpec, via_port: bool) -> dict[str, Any]:
+    """`count` e-stops + resets from benchmarks/estop_probe.py while `spec`'s load runs, to the
+    e-stop port (`via_port`) or through the REST server; ms and ticks."""
     probe: dict[str, Any] = {}
+    port = ["--estop-url", server.status()["loop"]["estop_port"]["url"]] if via_port else []
 
     async def begin(http: Any) -> None:
         probe["proc"] = subprocess.Popen(
             [sys.executable, "-m", "benchmarks.estop_probe", "--url", server.url, f"--token={server.token}", "--shm", server.shm().name,
-             "--count", str(count)],
+             "--count", str(count), *port],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     async def end(http: Any) -> None:
@@ -286,7 +291,8 @@ def phases(spec: LoadSpec, high: LoadSpec, estops: int, repeats: int, tmp: Path)
             out["rate_high"] = {"rate": high.rate, **loaded_window(server, high)}
         if estops > 0:
             estop_spec = LoadSpec(spec.rate, spec.view_clients, seconds=1.0, settle_s=spec.settle_s)  # on until the probe is done
-            out["estop"] = estops_under_load(server, estops, estop_spec)
+            out["estop"] = estops_under_load(server, estops, estop_spec, via_port=True)
+            out["estop_rest"] = estops_under_load(server, estops, estop_spec, via_port=False)
         if repeats > 0:
             out["server_stopped"] = [supervision.server_stopped(server) for _ in range(repeats)]
             out["loop_killed"] = [supervision.loop_killed(server) for _ in range(repeats)]
@@ -383,9 +389,11 @@ def main() -> int:
             _print_variant(f"{args.rate_high:g} req/s", figures["rate_high"])
         if args.estops > 0:
             figures["estop_channel"] = estops_direct(args.estops)
-        if "estop" in figures:
-            e = figures["estop"]
-            print(f"e-stop ×{e['count']}: request → applied p50 {e['request_to_applied_ms']['p50']:.2f} p99 "
+        for key, path in (("estop", "e-stop port"), ("estop_rest", "REST server")):
+            if key not in figures:
+                continue
+            e = figures[key]
+            print(f"e-stop via {path} ×{e['count']}: request → applied p50 {e['request_to_applied_ms']['p50']:.2f} p99 "
                   f"{e['request_to_applied_ms']['p99']:.2f} max {e['request_to_applied_ms']['max']:.2f} ms (request → sent p50 "
                   f"{e['request_to_sent_ms']['p50']:.2f} p99 {e['request_to_sent_ms']['p99']:.2f}, sent → applied p50 "
                   f"{e['sent_to_applied_ms']['p50']:.2f} p99 {e['sent_to_applied_ms']['p99']:.2f}); → row seen p99 "
@@ -412,8 +420,10 @@ def main() -> int:
         "probes: the loop's ClockPacer with an empty tick in a fresh process (benchmarks/pacing_probe.py); 'fifo' = SCHED_FIFO "
         f"{PROBE_FIFO_PRIORITY}, the shipped loop's priority; pooled = before and after together",
         "e-stop: request start (this machine's monotonic clock) → the answer's applied_mono_s (the loop's monotonic clock once "
-        "the tick that took the e-stop had written 0 N·m); split at the answer's sent_mono_s (the server sent it to the loop): "
-        "request → sent is HTTP and the server, sent → applied the command channel and the tick; ticks from the loop's tick counter",
+        "0 N·m was written: at once when the e-stop came in the wait between ticks, else by the tick that took it); 'estop' "
+        "through the e-stop port (server/api/estop_port.py), split at its received_mono_s (request → received: the port "
+        "process's HTTP; received → applied: the wire and the loop); 'estop_rest' through the REST server, split at "
+        "sent_mono_s; ticks from the loop's tick counter",
         "supervision runs unloaded (no requests, no view clients); killed servers run without the view",
     ]
     parameters = {"seconds": args.seconds, "variants": names, "rate": args.rate, "view_clients": args.view_clients,
@@ -449,8 +459,8 @@ def judge(figures: dict[str, Any], names: list[str], args: Any) -> tuple[list[Ba
         bars.append(Bar(f"|sim/wall − 1| at {args.rate_high:g} requests/s", abs(figures["rate_high"]["sim_over_wall"] - 1.0), 0.001, "<="))
     if "estop" in figures:
         e = figures["estop"]
-        bars.append(Bar("e-stop request → 0 N·m tick, p99", e["request_to_applied_ms"]["p99"], 2.0, "<=", "ms"))
-        bars.append(Bar("e-stop request → applying tick, ticks p99", e["ticks_request_to_applied"]["p99"], 2.0, "<=", "ticks"))
+        bars.append(Bar("e-stop (e-stop port) request → 0 N·m written, p99", e["request_to_applied_ms"]["p99"], 2.0, "<=", "ms"))
+        bars.append(Bar("e-stop (e-stop port) request → first safe tick, ticks p99", e["ticks_request_to_applied"]["p99"], 2.0, "<=", "ticks"))
     for key, field, label in (("server_killed", "safe_entry_s", "server SIGKILL → loop safe state, worst"),
                               ("server_stopped", "ramp_start_seen_s", "server SIGSTOP → loop ramps the assist down, worst"),
                               ("loop_killed", "healthz_503_s", "loop SIGKILL → /healthz 503, worst")):

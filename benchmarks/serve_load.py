@@ -169,7 +169,7 @@ class ServerProcess:
         self.token = secrets.token_urlsafe(16)
         self.headers = {"Authorization": f"Bearer {self.token}"}
         self.log_path = data_dir / "server.log"
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--viser-port", str(self.view_port or 0),
+        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--viser-port", str(self.view_port or 0), "--estop-port", "0",
                "--data-dir", str(data_dir), "--log-level", "warning", f"--token={self.token}", *self.serve_args]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,

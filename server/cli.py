@@ -28,6 +28,8 @@ def _add_serve(sub: Any) -> None:
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; off loopback a token is mandatory)")
     p.add_argument("--port", type=int, default=None, help="REST port (default 8000)")
     p.add_argument("--viser-port", type=int, default=None, help="live-view port (default 8080; 0 = no view)")
+    p.add_argument("--estop-port", type=int, default=None,
+                   help="e-stop port: POST /api/estop beside the loop, not through the server (default 8001; -1 = none)")
     p.add_argument("--token", default=None, help="bearer token for writes")
     p.add_argument("--data-dir", type=Path, default=None, help="directory for recordings")
     p.add_argument("--sample-hz", type=float, default=None, help="controller rate, Hz (default 1000)")
@@ -81,6 +83,7 @@ def serve(args: argparse.Namespace) -> int:
             "host": args.host,
             "port": args.port,
             "viser_port": args.viser_port,
+            "estop_port": args.estop_port,
             "token": args.token,
             "data_dir": args.data_dir,
             "sample_hz": args.sample_hz,
@@ -99,13 +102,15 @@ def serve(args: argparse.Namespace) -> int:
         overrides["rt_priority"] = None
     if overrides.get("viser_port") == 0:
         overrides["viser_port"] = None
+    if overrides.get("estop_port") == -1:
+        overrides["estop_port"] = None
     if args.backend_option:
         overrides["backend_options"] = parse_backend_options(args.backend_option)
     settings = Settings(**overrides)
     app = create_app(settings)
     settings = app.state.settings
-    print(f"powersteer: {settings.backend} backend, REST on http://{settings.host}:{settings.port} (docs at /docs)",
-          file=sys.stderr, flush=True)
+    print(f"powersteer: {settings.backend} backend, REST on http://{settings.host}:{settings.port} (docs at /docs)"
+          + (f", e-stop port {settings.estop_port}" if settings.estop_port else ""), file=sys.stderr, flush=True)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level)
     return 0
 

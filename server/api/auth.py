@@ -27,9 +27,11 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
-from server.api.settings import Settings
+if TYPE_CHECKING:  # type hints only: the e-stop port process imports this module without the settings (and scipy)
+    from server.api.settings import Settings
 
 LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain", "ip6-localhost", "127.0.0.1", "::1"})
 WILDCARDS = frozenset({"0.0.0.0", "::", ""})
@@ -63,11 +65,14 @@ def writes_require_token(settings: Settings) -> bool:
 
 def token_ok(settings: Settings, token: str | None) -> bool:
     """May a client presenting `token` (None = no token) write? Constant-time comparison."""
-    if not writes_require_token(settings):
-        return True
-    if not settings.token or token is None:
+    return not writes_require_token(settings) or token_matches(settings.token, token)
+
+
+def token_matches(expected: str | None, token: str | None) -> bool:
+    """`token` is the configured one (constant time); False when either is missing."""
+    if not expected or token is None:
         return False
-    return secrets.compare_digest(token.encode(), settings.token.encode())
+    return secrets.compare_digest(token.encode(), expected.encode())
 
 
 def resolve_token(settings: Settings) -> tuple[Settings, bool]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, AsyncIterator, Callable, Mapping
@@ -25,6 +26,7 @@ from controller.loop import SensorGapPolicy, SupervisionPolicy
 from controller.params import default_params
 from hwio.rider import PROFILES
 from server.api.auth import AccessPolicy, FailedAttempts, token_ok, writes_require_token
+from server.api.estop_port import EstopPort, PortRules
 from server.api.names import MODES, SPRINGS
 from server.api.settings import Settings
 from server.experiments.capture import CaptureService
@@ -84,11 +86,30 @@ def initial_configs(settings: Settings) -> tuple[AssistConfig, LimiterConfig]:
     return config, limits
 
 
-def build_loop(settings: Settings, stability: StabilityGuard | None = None) -> LoopClient:
+def build_loop(settings: Settings, stability: StabilityGuard | None = None, estop_port: EstopPort | None = None) -> LoopClient:
     """A loop client with the controller, limits and safety settings of `settings` (not started);
-    its changes judged by `stability` (default: in the calling thread)."""
+    its changes judged by `stability` (default: in the calling thread); with the e-stop port."""
     config, limits = initial_configs(settings)
-    return LoopClient(loop_options(settings), config, limits, stability=stability)
+    return LoopClient(loop_options(settings), config, limits, stability=stability, estop_port=estop_port)
+
+
+def bind_estop_port(settings: Settings) -> EstopPort | None:
+    """The e-stop port on settings.host:settings.estop_port with the REST app's rules (None when
+    disabled, or when the port cannot be bound: logged, the REST e-stop still works)."""
+    if settings.estop_port is None:
+        return None
+
+    def rules(port: int) -> PortRules:
+        return PortRules(hosts=AccessPolicy.for_server(settings, port),
+                         origins=AccessPolicy.for_server(settings, settings.port),  # the dashboard's page
+                         token=settings.token, token_required=writes_require_token(settings),
+                         parent_pid=os.getpid(), rt_priority=settings.rt_priority)
+
+    try:
+        return EstopPort(settings.host, settings.estop_port, rules)
+    except OSError:
+        log.exception("the e-stop port %s could not be bound; e-stops through the REST port only", settings.estop_port)
+        return None
 
 
 def _view(loop: LoopClient, settings: Settings, failures: FailedAttempts) -> Any | None:
@@ -141,8 +162,9 @@ def make_lifespan(settings: Settings) -> Callable[[FastAPI], Any]:
         # under the REST load with the default pool, 0.5 with one thread).
         threadpool_limits(limits=settings.blas_threads, user_api="blas")
         stability = StabilityGuard(workers=settings.guard_workers)
+        estop_port = bind_estop_port(settings)
         try:
-            loop = build_loop(settings, stability)
+            loop = build_loop(settings, stability, estop_port)
             if settings.gc_freeze:
                 # The start-up heap lives as long as the server: out of the collector's generations, so a
                 # full collection walks only what was allocated since (one held the server 110 ms). Done
@@ -153,6 +175,8 @@ def make_lifespan(settings: Settings) -> Callable[[FastAPI], Any]:
             loop.start()
         except BaseException:
             stability.close()  # a failed start leaves no worker behind
+            if estop_port is not None:
+                estop_port.close()
             raise
         pump = TelemetryPump(loop.telemetry)
         pump.start()
@@ -189,7 +213,9 @@ def make_lifespan(settings: Settings) -> Callable[[FastAPI], Any]:
             if captures is not None:
                 _quietly("capture buffer", captures.close)
             _quietly("telemetry pump", pump.stop)
-            _quietly("loop", loop.stop)
+            _quietly("loop", loop.stop)  # and its e-stop port process
+            if estop_port is not None:
+                _quietly("e-stop port", estop_port.close)
             _quietly("stability guard", stability.close)
             app.state.loop = app.state.experiments = app.state.sweeps = app.state.identification = None
             app.state.captures = app.state.view = None

@@ -184,6 +184,15 @@ class HeartbeatOut(BaseModel):
     age_s: float = Field(description="Time since the last heartbeat, s.")
 
 
+class EstopPortOut(BaseModel):
+    """The e-stop port: POST /api/estop served by a process of its own beside the loop (not through this server)."""
+
+    url: str = Field(description="Where to POST an e-stop (same rules as this server: Host, Origin, token).")
+    port: int
+    pid: int | None = Field(description="The port process of the current loop process.")
+    alive: bool
+
+
 class LoopProcessOut(BaseModel):
     """The loop process."""
 
@@ -194,6 +203,7 @@ class LoopProcessOut(BaseModel):
     restarts: int = Field(description="New loop processes started by POST /api/reset after one ended.")
     rt_priority: int | None = Field(description="SCHED_FIFO priority in force (None: normal scheduling, or refused by the OS).")
     cpu: int | None = Field(description="The CPU it is pinned to (None: any).")
+    estop_port: EstopPortOut | None = Field(None, description="The e-stop port beside this loop process (None: e-stops through this server only).")
 
 
 class StatusOut(BaseModel):
@@ -214,6 +224,7 @@ class StatusOut(BaseModel):
     fault_counts: dict[str, int] = Field(description="Safe-state entries per cause since start.")
     nonfinite_resets: int
     saturated_ticks: int = Field(description="Ticks where the limiter changed the law's command.")
+    sim_missed_periods: dict[str, int] | None = Field(None, description="Simulated bike: periods the loop missed (overruns) that the bike lived through with the command held (lived_through), and those beyond 4 at once (SensorGapPolicy.hold_s) that its time lost (dropped).")
     backend_counters: dict[str, Any]
     last_unusable_detail: str
     heartbeat: HeartbeatOut

@@ -25,6 +25,7 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="Address the REST server binds to; anything but loopback makes a token mandatory.")
     port: int = Field(8000, ge=0, le=65535, description="REST port (0 = ephemeral).")
     viser_port: int | None = Field(8080, ge=0, le=65535, description="Port of the live 3-D view; None/0 = no view.")
+    estop_port: int | None = Field(8001, ge=0, le=65535, description="Port of the e-stop port: POST /api/estop served by a process of its own beside the loop, not through this server (server/api/estop_port.py); 0 = ephemeral, None = none (e-stops through the REST port only).")
     backend: str = Field("sim", pattern=r"^(sim|can|[A-Za-z_][\w.]*:[A-Za-z_]\w*)$",
                          description='Hardware backend: "sim" (the simulated bike), "can" (the bike over CAN), or a '
                                      '"module:Class" BikeIO (a plug-in, or the stand-ins of the tests).')

@@ -4,6 +4,8 @@
                  woken by the bike's sensor frames), commands at tick boundaries, supervision
     engine.py    one tick: read → estimator + law + limiter (controller.loop) → write → publish
     pacing.py    when a tick starts: clock deadlines, free-running, or the sensor frame
+    scheduling.py  what the loop's processes ask of the OS (SCHED_FIFO, affinity, locked memory)
+    estop_wire.py  the e-stop port's socket to the loop (server/api/estop_port.py serves the port)
     shm.py       the shared memory: telemetry, timing, events, status, raw CAN frames
     messages.py  the command channel's messages and acknowledgements
     client.py    LoopClient: starts and supervises the process, sends commands, reads the rings

@@ -22,6 +22,7 @@ process, latched in the safe state (cause "startup"); a second reset leaves it.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import logging
 import os
@@ -47,11 +48,13 @@ from controller.limiter import LimiterConfig
 from controller.loop import SensorGapPolicy, SupervisionPolicy
 from controller.telemetry import TelemetryRing, state_body
 from server.errors import Busy, Invalid, LoopUnavailable, NotAvailable
+from server.loop import estop_wire
 from server.loop import messages as m
 from server.loop import shm as shm_words
 from server.loop.changes import build_config, config_dict
 from server.loop.stability_guard import StabilityGuard
-from server.loop.process import LoopSpec, set_realtime
+from server.loop.process import LoopSpec
+from server.loop.scheduling import set_realtime
 from server.loop.shm import LoopShm, ShmLayout
 from server.plain import plain
 
@@ -88,6 +91,15 @@ def _pythonpath() -> str:
     return PROJECT_ROOT + (os.pathsep + extra if extra else "")
 
 Callback = Callable[[str, dict[str, Any]], None]
+
+
+def _wait_or_kill(process: subprocess.Popen[bytes], timeout_s: float) -> None:
+    """Wait for a child that was told to end; SIGKILL it after `timeout_s`."""
+    try:
+        process.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(2.0)
 
 
 @dataclass(frozen=True)
@@ -148,10 +160,13 @@ class LoopClient:
         backend_name: the name reported in the status (default options.backend).
         stability: the stability guard that judges every change (default: one computing in the
             calling thread, owned and closed by this client).
+        estop_port: the e-stop port (server/api/estop_port.py `EstopPort`): beside each loop
+            process, a port process on its own e-stop wire (None: e-stops through the server only).
     """
 
     def __init__(self, options: LoopOptions, config: AssistConfig, limits: LimiterConfig,
-                 backend_name: str | None = None, stability: StabilityGuard | None = None) -> None:
+                 backend_name: str | None = None, stability: StabilityGuard | None = None,
+                 estop_port: Any | None = None) -> None:
         self.options = options
         self.backend_name = backend_name or options.backend
         self.period_s = 1.0 / options.sample_hz
@@ -171,6 +186,8 @@ class LoopClient:
         self.telemetry: TelemetryRing = self._shm.telemetry
         """The loop's telemetry ring (read by index; see controller.telemetry)."""
         self._process: subprocess.Popen[bytes] | None = None
+        self._estop_port = estop_port
+        self._estop_process: subprocess.Popen[bytes] | None = None
         self._conn: Connection | None = None
         self._send_lock = threading.Lock()
         self._pending: dict[int, Future[m.Ack]] = {}
@@ -228,12 +245,50 @@ class LoopClient:
             gap_policy=o.gap_policy, start_latched=start_latched, rt_priority=o.rt_priority, cpu=o.cpu,
             lock_memory=o.lock_memory, gc_mode=o.gc_mode, spin_s=o.spin_s,
         )
+        wire_loop, wire_port = estop_wire.pair() if self._estop_port is not None else (None, None)
+        if wire_loop is not None:
+            spec = dataclasses.replace(spec, estop_fd=wire_loop.fileno())
         ours, theirs = socket.socketpair()
-        process = subprocess.Popen(
-            [sys.executable, "-m", "server.loop", "--fd", str(theirs.fileno())],
-            pass_fds=[theirs.fileno()], cwd=PROJECT_ROOT, env={**os.environ, "PYTHONPATH": _pythonpath()},
-        )
-        theirs.close()
+        try:
+            process = subprocess.Popen(
+                [sys.executable, "-m", "server.loop", "--fd", str(theirs.fileno())],
+                pass_fds=[theirs.fileno()] + ([wire_loop.fileno()] if wire_loop is not None else []),
+                cwd=PROJECT_ROOT, env={**os.environ, "PYTHONPATH": _pythonpath()},
+            )
+        finally:
+            theirs.close()
+            if wire_loop is not None:
+                wire_loop.close()
+        try:
+            self._handshake(process, ours, spec)
+            if wire_port is not None:
+                self._start_estop_port(wire_port)
+        finally:
+            if wire_port is not None:
+                wire_port.close()
+
+    def _start_estop_port(self, wire_port: socket.socket) -> None:
+        """The e-stop port process of this loop process (it ends with the loop's end of the wire)."""
+        refused = self._estop_port.refuse_waiting()
+        if refused:
+            self.events.add("estop_port_refused", "process", f"{refused} e-stop request(s) made while no loop process ran "
+                            "were answered 503 (not applied: they would come after what happened since)")
+        argv, fds, stdin = self._estop_port.command(wire_port.fileno())
+        process = subprocess.Popen(argv, pass_fds=fds, stdin=subprocess.PIPE, cwd=PROJECT_ROOT,
+                                   env={**os.environ, "PYTHONPATH": _pythonpath()})
+        assert process.stdin is not None
+        process.stdin.write(stdin)
+        process.stdin.close()
+        self._estop_process = process
+        self.events.add("estop_port_started", "process", f"e-stop port process {process.pid} on {self._estop_port.url}")
+
+    def _reap_estop_port(self, timeout_s: float = 2.0) -> None:
+        """The port process ends with its wire; wait for it (kill it if it lingers)."""
+        process, self._estop_process = self._estop_process, None
+        if process is not None:
+            _wait_or_kill(process, timeout_s)
+
+    def _handshake(self, process: subprocess.Popen[bytes], ours: socket.socket, spec: LoopSpec) -> None:
         parent_conn = Connection(ours.detach())
         parent_conn.send(spec)
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -274,11 +329,8 @@ class LoopClient:
                     conn.send(m.Stop())
             except (OSError, ValueError):
                 pass
-            try:
-                process.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(2.0)
+            _wait_or_kill(process, timeout_s)
+        self._reap_estop_port()
         self._alive = False
         self._stop_threads.set()
         self._notify_q.put(None)
@@ -332,6 +384,7 @@ class LoopClient:
             fut = self._pending.pop(seq, None)
             if fut is not None and not fut.done():
                 fut.set_exception(LoopUnavailable("the loop process ended before it applied the change"))
+        self._reap_estop_port()  # it ended with the loop's end of its wire
         how = f"killed by signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
         self._exit = {"exit_code": code, "how": how, "t": time.time()}
         if not self._stopping:
@@ -649,7 +702,16 @@ class LoopClient:
             "scheduling_refused": sched.get("refused", []), "gc_mode": self.options.gc_mode, "exit": self._exit,
             "supervisor_rt_priority": self._supervisor_rt,
             "heartbeat_gap_max_s": self._heartbeat_gap_max_s,
+            "estop_port": self.estop_port_info(),
         }
+
+    def estop_port_info(self) -> dict[str, Any] | None:
+        """The e-stop port (None without one): its URL and its process of this loop process."""
+        if self._estop_port is None:
+            return None
+        process = self._estop_process
+        return {"url": self._estop_port.url, "port": self._estop_port.port, "pid": process.pid if process is not None else None,
+                "alive": process is not None and process.poll() is None}
 
     def status_snapshot(self) -> dict[str, Any]:
         """GET /api/status body."""
@@ -677,6 +739,7 @@ class LoopClient:
             "gap_policy": loop.get("gap_policy"),
             "nonfinite_resets": loop.get("nonfinite_resets", 0),
             "saturated_ticks": loop.get("saturated_ticks", 0),
+            "sim_missed_periods": loop.get("sim_missed_periods"),
             "backend_counters": loop.get("backend_counters", {}),
             "last_unusable_detail": loop.get("last_unusable_detail", ""),
             "heartbeat": {"required": self.options.heartbeat_timeout_s is not None,

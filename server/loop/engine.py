@@ -66,6 +66,16 @@ class LoopEngine:
         self._events_seen = core.events.total
         self._ticks = 0
         self._last_t_s = math.nan
+        self.max_elapse_periods = max(1, round(core.gap_policy.hold_s / self.period_s))
+        """A simulated bike lives through at most this many missed periods at once: as long as a
+        real bike's controller holds its command over a sensor gap (SensorGapPolicy.hold_s, 4 ms).
+        A longer stall of the loop (the machine's worst, a stopped process) is not caught up: its
+        periods are dropped (counted) and the bike's time falls behind the wall clock by them —
+        living through 30 ms of a held command at once kicked the DOB into an oscillation."""
+        self.elapsed_periods = 0
+        """Missed periods a simulated bike lived through (elapse)."""
+        self.dropped_periods = 0
+        """Missed periods beyond MAX_ELAPSE_PERIODS at once: the simulated bike's time lost them."""
         live = shm.live
         live[shm_words.W_PID] = os.getpid()
         live[shm_words.W_TICKS] = 0.0
@@ -86,6 +96,22 @@ class LoopEngine:
             return self.backend.read(), None
         except Exception as exc:  # noqa: BLE001 - a backend bug must not stop the loop
             return None, f"read() raised {exc!r}"
+
+    def elapse(self, missed: int) -> int:
+        """The periods a tick overran (`missed`, from the pacer), lived through by a simulated
+        bike with its command held, so its time keeps the wall clock's: how many it simulated
+        (0 for real hardware, whose time runs by itself, and when free-running)."""
+        if missed <= 0 or not self.paced_by_simulation or self.free_run:
+            return 0
+        n = min(missed, self.max_elapse_periods)
+        try:
+            done = self.backend.elapse(n)
+        except Exception as exc:  # noqa: BLE001 - a backend bug must not stop the loop
+            self.core.enter_safe_state(SafeCause.BACKEND_ERROR, f"elapse() raised {exc!r}", time.time(), None)
+            done = 0
+        self.elapsed_periods += done
+        self.dropped_periods += missed - done
+        return done
 
     def update_and_write(self, sample: SensorSample | None, error: str | None, *, dt_s: float, gap_s: float | None,
                          supervisor_age_s: float | None, heartbeat_age_s: float | None) -> TickResult:
@@ -127,6 +153,13 @@ class LoopEngine:
             self._events_seen = core.events.total
             self._dirty = True
         return result
+
+    def write_zero(self) -> None:
+        """0 N·m to the drive between ticks (an e-stop: the next tick, in the safe state, writes 0 too)."""
+        try:
+            self.backend.write(0.0)
+        except Exception as exc:  # noqa: BLE001
+            self.core.enter_safe_state(SafeCause.BACKEND_ERROR, f"write() raised {exc!r}", time.time(), None)
 
     def publish_status_if_due(self) -> None:
         """`publish_status` when something changed or every PUBLISH_EVERY_TICKS ticks. The loop
@@ -217,6 +250,7 @@ class LoopEngine:
             "gap_policy": dataclasses.asdict(core.gap_policy),
             "nonfinite_resets": core.nonfinite_resets,
             "saturated_ticks": core.saturated_ticks,
+            "sim_missed_periods": {"lived_through": self.elapsed_periods, "dropped": self.dropped_periods},
             "backend_counters": counters,
             "last_unusable_detail": self.last_unusable_detail,
             "loop_error": self.loop_error,

@@ -1,7 +1,9 @@
 """When the next tick starts: absolute clock deadlines, free-running, or the bike's sensor frame.
 
 ros2_control's read → update → write against absolute deadlines: a tick that ends after
-the next deadline *skips* the missed cycles (counted) instead of bursting to catch up. Each
+the next deadline *skips* the missed cycles (counted) instead of bursting to catch up (a
+simulated bike lives through them with the command held, `LoopEngine.elapse`: its time is
+the wall clock's, as a real bike's is). Each
 pacer reports, per tick, its lateness (how long after the moment it should have started)
 and the cycles it missed; `controller.timing.LoopTiming` records them.
 

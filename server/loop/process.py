@@ -13,7 +13,12 @@ process inherits nothing from the server but that socket, and imports only what 
        republish the status if due. Paced by the clock, the wait itself applies commands as
        they arrive while `SLACK_BUDGET_S` of it is left, so a configuration change (≈ 0.35 ms
        to unpickle and retune) is mostly done in the slack, not in front of a tick. An e-stop
-       is acknowledged after the write of the tick that applied it (0 N·m), with that moment.
+       (from the command channel or the e-stop port's wire, server/loop/estop_wire.py) taken in
+       the wait writes 0 N·m to the drive at once; taken at a tick's start, that tick writes it;
+       either way it is acknowledged after the next tick's write (its row, the first in the safe
+       state, exists then), with the moment 0 N·m was written.
+       A tick that overran its period: the pacer skips the missed deadlines, and a simulated
+       bike lives through those periods with the command held (`LoopEngine.elapse`).
     4. supervision: while the server is silent longer than `SupervisionPolicy.ramp_s` the
        assist ramps to zero; beyond `latch_s` the safe state latches (cause "supervisor"; the
        loop stays, latched, for the server to recover);
@@ -24,13 +29,12 @@ process inherits nothing from the server but that socket, and imports only what 
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import gc
 import math
 import os
 import select
 import signal
+import socket
 import time
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -40,11 +44,13 @@ from controller.assist import PreparedConfig
 from controller.limiter import LimiterConfig
 from controller.loop import LoopCore, SafeCause, SensorGapPolicy, SupervisionPolicy
 from hwio.registry import open_backend
+from server.loop import estop_wire
 from server.loop import messages as m
 from server.loop import shm as shm_words
 from server.loop.engine import LoopEngine
 from server.loop.gcstats import GcPauses
 from server.loop.pacing import ClockPacer, FramePacer, FreeRun
+from server.loop.scheduling import configure_scheduling, set_realtime
 from server.loop.shm import FRAME_ERROR, FRAME_EXTENDED, FRAME_TX, LoopShm, ShmLayout
 
 MAX_COMMANDS_PER_TICK = 8
@@ -57,7 +63,6 @@ PARENT_CHECK_EVERY_TICKS = 100
 """How often the loop checks that its parent still lives (besides the pipe's end-of-file)."""
 STOP_GRACE_S = 0.05
 """After the safe-state ramp time, the loop stops even if the torque has not reached zero, s."""
-MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
 @dataclass(frozen=True)
@@ -83,6 +88,8 @@ class LoopSpec:
         shm_name, shm_layout: the shared memory to attach.
         instance: 1 for the first loop process of a server, +1 per restart.
         parent_pid: the server's pid.
+        estop_fd: the loop's end of the e-stop wire (server/loop/estop_wire.py), inherited at
+            this descriptor number; None = no e-stop port.
     """
 
     backend: str
@@ -105,47 +112,7 @@ class LoopSpec:
     lock_memory: bool = True
     gc_mode: str = "freeze"
     spin_s: float = 200e-6
-
-
-def configure_scheduling(rt_priority: int | None, cpu: int | None, lock_memory: bool) -> dict[str, Any]:
-    """Ask the OS for what the spec wants; returns what was granted and what was refused (and why)."""
-    out: dict[str, Any] = {"rt_priority": None, "cpu": None, "memory_locked": False, "refused": []}
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-            out["cpu"] = cpu
-        except (OSError, ValueError) as exc:
-            out["refused"].append(f"CPU affinity {cpu}: {exc}")
-    if rt_priority is not None:
-        if set_realtime(rt_priority):
-            out["rt_priority"] = rt_priority
-        else:
-            out["refused"].append(f"SCHED_FIFO {rt_priority}: not permitted (needs CAP_SYS_NICE or an rtprio limit)")
-    if lock_memory:
-        # MCL_ONFAULT locks pages as they are touched instead of faulting in every mapped page
-        # now: the loop's working set (touched in its first ticks) is what must not be paged out,
-        # not all of scipy's and both OpenBLAS libraries' mappings. Without it the process locked
-        # 420 MB instead of ≈ 110 MB, and its death took the kernel 30–80 ms instead of 6–10 ms to
-        # tear down, delaying the server's notice (benchmarks/loop_under_load.py). Kernels before
-        # 4.4 refuse the flag (EINVAL): lock everything then.
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0 or libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-            out["memory_locked"] = True
-        else:
-            out["refused"].append(f"mlockall: {os.strerror(ctypes.get_errno())}")
-    return out
-
-
-def set_realtime(priority: int | None) -> bool:
-    """SCHED_FIFO at `priority`, or back to normal scheduling with None; True when it took effect."""
-    try:
-        if priority is None:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        else:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (OSError, AttributeError, ValueError):
-        return False
+    estop_fd: int | None = None
 
 
 def frame_tap(shm: LoopShm) -> Any:
@@ -224,28 +191,56 @@ class _Supervision:
         self.stop: str | None = None
         self.unwritten: list[tuple[int, Any]] = []
         """E-stops applied, acknowledged once a tick has written their 0 N·m: (seq, result)."""
+        self.wire = estop_wire.LoopEnd(socket.socket(fileno=spec.estop_fd)) if spec.estop_fd is not None else None
+        """The e-stop port's wire (None without one)."""
+        self.zero_written_mono_s: float | None = None
+        """When an e-stop taken in the wait wrote 0 N·m to the drive (until the next tick answers it)."""
 
     def idle(self, timeout_s: float) -> None:
-        """The clock pacer's wait: commands applied as they arrive while more than
+        """The clock pacer's wait: commands and e-stops applied as they arrive while more than
         SLACK_BUDGET_S of it is left; returns early after applying some."""
         if self.gone is None and timeout_s > SLACK_BUDGET_S:
+            waits: list[Any] = [self.conn]
+            if self.wire is not None and self.wire.open:
+                waits.append(self.wire)
             # select, not Connection.poll: poll's timeout is rounded up to whole milliseconds
-            ready, _, _ = select.select([self.conn], [], [], timeout_s - SLACK_BUDGET_S)
+            ready, _, _ = select.select(waits, [], [], timeout_s - SLACK_BUDGET_S)
             if ready:
                 self.take_commands()
+                if self._estops_unanswered() and self.zero_written_mono_s is None:
+                    # an e-stop between ticks: 0 N·m to the drive now, not at the next tick (up
+                    # to a period later)
+                    self.engine.write_zero()
+                    self.zero_written_mono_s = time.monotonic()
         else:
             time.sleep(timeout_s)
 
     def acknowledge_written(self) -> None:
-        """After a tick's write: acknowledge the e-stops it applied, with its tick and this moment."""
-        if self.unwritten:
-            tick, now = self.engine.ticks - 1, time.monotonic()
+        """After a tick's write: acknowledge the e-stops it applied — the first tick in the safe
+        state, its row written — with the moment 0 N·m went to the drive (in the wait before the
+        tick, or this tick's write: now)."""
+        if self._estops_unanswered():
+            tick, written = self.engine.ticks - 1, self.zero_written_mono_s or time.monotonic()
             for seq, result in self.unwritten:
-                self._send_ack(m.Ack(seq, tick, now, result=result))
+                self._send_ack(m.Ack(seq, tick, written, result=result))
             self.unwritten.clear()
+            if self.wire is not None:
+                self.wire.answer(tick, written)
+        self.zero_written_mono_s = None
+
+    def _estops_unanswered(self) -> bool:
+        return bool(self.unwritten) or (self.wire is not None and self.wire.pending)
+
+    def take_estops(self) -> None:
+        """The e-stop port's e-stops, first (one non-blocking receive when there are none)."""
+        if self.wire is not None:
+            for cause in self.wire.take():
+                self.engine.apply(m.Estop(cause))
 
     def take_commands(self) -> None:
-        """Apply up to MAX_COMMANDS_PER_TICK waiting messages; note EOF (the server is gone)."""
+        """The e-stop port's e-stops, then up to MAX_COMMANDS_PER_TICK waiting messages; note EOF
+        (the server is gone)."""
+        self.take_estops()
         conn, engine = self.conn, self.engine
         for _ in range(MAX_COMMANDS_PER_TICK):
             try:
@@ -345,7 +340,9 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
         woken = perf() if frames else start
         gap = (woken - prev_start) if (prev_start is not None and not free) else None
         cycles = getattr(backend, "cycles_last_read", 1) if frames else 1
-        dt = period if engine.paced_by_simulation else period * (max(cycles, 1) if frames else held)
+        # the time since the previous sample: a frame-paced bike says how many cycles; a clock-paced
+        # one (a simulated bike too: it lived through the periods the previous tick missed) held periods
+        dt = period * (max(cycles, 1) if frames else held)
         engine.update_and_write(sample, error, dt_s=dt, gap_s=gap, supervisor_age_s=now - sup.last_message,
                                 heartbeat_age_s=sup.heartbeat_age_s(now))
         end = perf()
@@ -354,7 +351,7 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
         lateness, missed = pacer.account(woken, end, age, cycles)
         timing.record(woken, (woken - prev_start) if prev_start is not None else None, lateness, end - woken, missed,
                       latency_s=age + (end - woken))
-        held = 1 + missed
+        held = 1 + (engine.elapse(missed) if engine.paced_by_simulation else missed)
         prev_start = woken
         engine.publish_status_if_due()
 

@@ -86,14 +86,15 @@ def test_loop_under_load_smoke(tmp_path: Path) -> None:
     _check_window(high)
     assert sum(high["requests"].values()) > sum(default["requests"].values())  # 150 requests/s against 50
 
-    estop = figures["estop"]
-    assert estop["count"] == 3 and not estop["failures"] and estop["all_under_load"]
-    per = estop["per_estop"]
-    for applied, answer, ticks in zip(per["applied_ms"], per["answer_ms"], per["ticks"]):
-        assert 0 < applied < answer, (applied, answer)  # the loop took it before the answer came back
-        assert isinstance(ticks, int) and ticks >= 0
-    assert sum(estop["safe_cause_in_answer"].values()) == estop["count"]
-    assert 0 <= estop["rows_not_the_applying_tick"] <= estop["count"]
+    for key in ("estop", "estop_rest"):  # to the e-stop port, and through the REST server
+        estop = figures[key]
+        assert estop["count"] == 3 and not estop["failures"] and estop["all_under_load"], key
+        per = estop["per_estop"]
+        for sent, applied, answer, ticks in zip(per["sent_ms"], per["applied_ms"], per["answer_ms"], per["ticks"]):
+            assert 0 < sent <= applied < answer, (key, sent, applied, answer)  # handed on, written, then answered
+            assert isinstance(ticks, int) and ticks >= 0
+        assert sum(estop["safe_cause_in_answer"].values()) == estop["count"]
+        assert 0 <= estop["rows_not_the_applying_tick"] <= estop["count"]
     channel = figures["estop_channel"]  # the same through LoopClient directly, without HTTP
     assert channel["count"] == 3 and channel["request_to_applied_ms"]["n"] == 3
     assert 0 < channel["request_to_applied_ms"]["min"] and channel["ticks_request_to_applied"]["min"] >= 0
@@ -122,7 +123,7 @@ def test_loop_under_load_smoke(tmp_path: Path) -> None:
     else:
         assert noisy_bar in bars and not quiet_bars & set(bars)
         assert math.isclose(bars[noisy_bar]["limit"], 150.0 * pooled["late_fraction"])
-    for name in ("|sim/wall − 1| at 150 requests/s", "e-stop request → 0 N·m tick, p99", "e-stop request → applying tick, ticks p99",
+    for name in ("|sim/wall − 1| at 150 requests/s", "e-stop (e-stop port) request → 0 N·m written, p99", "e-stop (e-stop port) request → first safe tick, ticks p99",
                  "server SIGKILL → loop safe state, worst", "server SIGSTOP → loop ramps the assist down, worst", "loop SIGKILL → /healthz 503, worst"):
         assert name in bars and finite(bars[name]["measured"]), name
 

@@ -80,6 +80,7 @@ def test_settings(**overrides: Any) -> Settings:
     watchdog (CI machines stall)."""
     base: dict[str, Any] = {
         "viser_port": None,
+        "estop_port": 0,  # ephemeral: a fixed port would collide between test servers
         "watchdog_s": 1.0,
         "port": 0,
         "assist_mode": "dob",

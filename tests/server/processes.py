@@ -60,7 +60,7 @@ class ServerProcess:
         self.port = free_port()
         self.data_dir = Path(tempfile.mkdtemp(prefix="powersteer-proc-"))
         self.log_path = self.data_dir / "server.log"
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--viser-port", "0",
+        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--viser-port", "0", "--estop-port", "0",
                "--data-dir", str(self.data_dir), "--log-level", "warning", *args]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,

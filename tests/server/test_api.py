@@ -365,7 +365,10 @@ def test_requests_are_served_while_the_loop_ticks_on(sim_server: LiveServer) -> 
     for th in threads:
         th.start()
     for k in range(20):
-        assert c.patch("/api/config", json={"omega_c_hz": 8.0 + (k % 3), "force": True}).status_code == 200
+        # changes through the whole path (validation, guard, the loop's ack) that leave the dynamics
+        # alone: ω_c 8…10 Hz here once drove the forced configuration into a limit cycle (14 Hz),
+        # which the oscillation monitor latched, as it should — not what this test is about
+        assert c.patch("/api/config", json={"torque_limit_nm": 4.0 + 0.5 * (k % 3), "force": True}).status_code == 200
     stop.set()
     for th in threads:
         th.join()

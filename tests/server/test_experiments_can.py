@@ -33,7 +33,7 @@ def test_can_experiment_records_raw_frames(tmp_path: Path) -> None:
         while (body := c.get(r.headers["Location"]).json())["status"] not in ("done", "failed", "cancelled"):
             assert time.monotonic() < deadline, body
             time.sleep(0.05)
-        assert body["status"] == "done", body
+        assert body["status"] == "done", body.get("error")  # the whole body is cut in pytest's report
         assert body["realtime"] is True  # hardware is never free-run
         summary = body["summary"]
         assert summary["mass_is_label"] is True and summary["conditions"][0]["mass_kg"] == 12.5

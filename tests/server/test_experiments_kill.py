@@ -32,7 +32,7 @@ def _serve(data_dir: Path) -> tuple[subprocess.Popen[str], str]:
     exe = shutil.which("powersteer")
     cmd = [exe] if exe else [sys.executable, "-m", "server.cli"]
     proc = subprocess.Popen(
-        [*cmd, "serve", "--data-dir", str(data_dir), "--viser-port", "0", "--port", str(port), "--log-level", "warning"],
+        [*cmd, "serve", "--data-dir", str(data_dir), "--viser-port", "0", "--estop-port", "0", "--port", str(port), "--log-level", "warning"],
         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     url = f"http://127.0.0.1:{port}"

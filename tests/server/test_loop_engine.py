@@ -89,3 +89,48 @@ def test_limits_are_relative_to_the_state_at_the_start(engine: LoopEngine) -> No
     engine.apply(m.SetExcitation(ConstantTorque(0.5), t0_s=0.0, limits=limits))
     _tick(engine, 500)  # 0.5 N·m twists the spring ≈ 0.015 rad: inside the limit
     assert engine.core.safety.latched is False
+
+
+def test_a_simulated_bike_lives_through_the_periods_a_tick_missed(engine: LoopEngine) -> None:
+    # the bike's time keeps the wall clock's: 3 missed periods advance it by 3 periods more than the ticks
+    _tick(engine, 5)
+    t_before = engine.read()[0].t_s
+    assert engine.elapse(3) == 3
+    t_after = engine.read()[0].t_s
+    assert t_after - t_before == pytest.approx(4 * PERIOD_S)
+    assert (engine.elapsed_periods, engine.dropped_periods) == (3, 0)
+
+
+def test_a_missed_period_holds_the_command_as_the_drive_does() -> None:
+    # two bikes from the same state and command: elapse(n) on one equals n plain reads on the other
+    bikes = [SimBike(mass_kg=10.0, handlebar_held=False, rider_profile="hold") for _ in range(2)]
+    for bike in bikes:
+        for _ in range(20):
+            bike.read()
+            bike.write(0.7)
+    assert bikes[0].elapse(7) == 7
+    for _ in range(7):
+        bikes[1].read()
+    a, b = bikes[0].read(), bikes[1].read()
+    assert (a.t_s, a.theta_h_rad, a.theta_m_rad, a.rider_torque_nm) == (b.t_s, b.theta_h_rad, b.theta_m_rad, b.rider_torque_nm)
+    assert bikes[0].truth.motor_torque_nm == 0.7
+
+
+def test_a_long_stall_is_caught_up_only_to_its_bound_and_the_rest_counted(engine: LoopEngine) -> None:
+    MAX_ELAPSE_PERIODS = engine.max_elapse_periods
+    assert MAX_ELAPSE_PERIODS == 4  # the gap policy's hold, 4 ms, at 1 kHz
+    _tick(engine, 2)
+    t_before = engine.read()[0].t_s
+    assert engine.elapse(MAX_ELAPSE_PERIODS + 40) == MAX_ELAPSE_PERIODS
+    assert engine.read()[0].t_s - t_before == pytest.approx((MAX_ELAPSE_PERIODS + 1) * PERIOD_S)
+    assert (engine.elapsed_periods, engine.dropped_periods) == (MAX_ELAPSE_PERIODS, 40)
+    engine.publish_status()
+    assert engine.shm.snapshot.read()["sim_missed_periods"] == {"lived_through": MAX_ELAPSE_PERIODS, "dropped": 40}
+
+
+def test_nothing_is_lived_through_when_free_running_or_on_time(engine: LoopEngine) -> None:
+    _tick(engine, 2)
+    assert engine.elapse(0) == 0
+    engine.set_free_run(True)
+    assert engine.elapse(5) == 0  # free-running, simulated time is the loop's own
+    assert (engine.elapsed_periods, engine.dropped_periods) == (0, 0)

@@ -28,6 +28,8 @@ from tests.server.conftest import start_server, test_settings
 from tests.server.fake_backends import FAKE
 from tests.server.processes import ServerProcess, alive, wait_for
 
+PERIOD_S = 1e-3
+
 
 def _client(backend: str = "sim", backend_options: dict[str, Any] | None = None, config: AssistConfig | None = None,
             limits: LimiterConfig | None = None, **options: Any) -> LoopClient:
@@ -71,19 +73,31 @@ def test_an_estop_is_answered_after_the_tick_that_applied_it(loop: LoopClient) -
         assert loop.reset()["safe_state"] is False
 
 
-def test_free_run_and_paced_give_identical_numbers() -> None:
+def test_free_run_and_paced_give_identical_numbers_until_a_period_is_missed() -> None:
+    """Paced, the simulated bike lives through the periods a late tick missed (its time is the
+    wall clock's): its samples are the free run's until the first missed period, and every step
+    of its time after is a whole number of periods, the extra ones those the status counts."""
     n = 600
-    data = {}
+    data, lived = {}, {}
     for free in (True, False):
         client = _client(free_run=free)
         try:
             _ticks(client, n)
             w = client.telemetry.last(client.telemetry.count)
+            wait_for(lambda: client.status_snapshot()["ticks"] >= w.first_index + len(w), 5.0, "status of those ticks")
+            lived[free] = client.status_snapshot()["sim_missed_periods"]
         finally:
             client.stop()
         assert w is not None and w.first_index == 0
         data[free] = np.column_stack([w.data[k][:n] for k in ("t_s", "theta_h_rad", "assist_cmd_nm", "assist_torque_nm")])
-    np.testing.assert_array_equal(data[True], data[False])
+    assert lived[True] == {"lived_through": 0, "dropped": 0}
+    steps = np.diff(data[False][:, 0]) / PERIOD_S
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+    assert np.all(np.round(steps) >= 1)
+    extra = int(np.round(steps).sum()) - (n - 1)
+    assert extra <= lived[False]["lived_through"]  # the status counts those after the rows compared, too
+    first_jump = int(np.argmax(np.round(steps) > 1)) + 1 if extra else n
+    np.testing.assert_array_equal(data[True][:first_jump], data[False][:first_jump])
 
 
 def test_commands_are_acknowledged_and_notified(loop: LoopClient) -> None:

@@ -19,13 +19,14 @@ def main() -> None:
     ap.add_argument("--viser-port", type=int, required=True)
     ap.add_argument("--token", default=None)
     ap.add_argument("--data-dir", default="data")
+    ap.add_argument("--estop-port", type=int, default=0, help="0: ephemeral; -1: none")
     args = ap.parse_args()
 
     from server.api.app import create_app
     from server.api.settings import Settings
 
     settings = Settings(host="127.0.0.1", port=args.port, viser_port=args.viser_port, token=args.token or None,
-                        data_dir=args.data_dir)
+                        data_dir=args.data_dir, estop_port=None if args.estop_port < 0 else args.estop_port)
     app = create_app(settings)
     uvicorn.run(app, host="127.0.0.1", port=args.port, log_level="warning", lifespan="on")
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from tests.server.processes import wait_for
 from tests.web.conftest import LiveServer, free_port, launch_chromium
 
 ATTACK = """<!doctype html><html><body>
@@ -141,9 +142,60 @@ def test_the_dashboard_writes_without_a_token_on_the_open_demo(page: Any, open_s
     open_server.http.post("/api/reset")
     page.goto(open_server.url + "/")
     page.wait_for_function("document.getElementById('s-t_s').textContent !== '—'", timeout=15_000)
+    page.wait_for_function("document.getElementById('status-line').textContent.includes('backend')", timeout=15_000)
     page.click("#estop")
     page.wait_for_function("document.body.innerText.includes('SAFE')", timeout=10_000)
-    assert open_server.http.get("/api/state").json()["safe_state"] is True
+    status = open_server.http.get("/api/status").json()
+    assert status["safety"]["safe_state"] is True
+    # the dashboard's page may call the e-stop port (its CORS admits the server's own origin only)
+    assert status["safety"]["detail"] == "e-stop port: dashboard e-stop"
+    page.click("#reset")
+    page.wait_for_function("document.getElementById('s-safe').textContent === 'assisting'", timeout=10_000)
     audit = [e for e in open_server.http.get("/api/status").json()["events"] if e["kind"] == "write"]
-    assert audit[-1]["cause"] == "POST /api/estop" and f"127.0.0.1:{open_server.port}" in audit[-1]["detail"]
+    assert audit[-1]["cause"] == "POST /api/reset" and f"127.0.0.1:{open_server.port}" in audit[-1]["detail"]
+
+
+def test_a_page_from_another_origin_cannot_use_the_estop_port(page: Any, open_server: LiveServer, attacker_site: str) -> None:
+    """The e-stop port keeps the REST app's rule: a foreign page's bodiless POST reaches it (a
+    browser sends that without asking) and is refused by its Origin; a JSON POST is stopped by
+    the browser at the preflight, which the port refuses for that origin."""
+    http_ = open_server.http
+    port = http_.get("/api/status").json()["loop"]["estop_port"]["port"]
+    http_.post("/api/reset")
+    page.goto(attacker_site)
+    page.wait_for_function("window.results && window.results.done === true", timeout=20_000)
+    results = page.evaluate("""async (port) => {
+        const url = "http://127.0.0.1:" + port + "/api/estop";
+        const out = {};
+        try { await fetch(url, {method: "POST", mode: "no-cors", body: "{}"}); out.simple = "sent"; }
+        catch (e) { out.simple = "blocked"; }
+        try {
+          const r = await fetch(url, {method: "POST", headers: {"content-type": "application/json"}, body: "{}"});
+          out.json = "answered " + r.status;
+        } catch (e) { out.json = "blocked"; }
+        return out;
+    }""", port)
+    assert results == {"simple": "sent", "json": "blocked"}, results
+    status = http_.get("/api/status").json()
+    assert status["safety"]["safe_state"] is False, status["safety"]  # neither e-stop took effect
+
+
+def test_the_dashboard_estop_falls_back_to_rest_when_the_port_fails(page: Any, open_server: LiveServer) -> None:
+    """The e-stop port unreachable (its requests aborted in the browser): the same button's
+    e-stop goes through POST /api/estop, which the audit shows."""
+    port = open_server.http.get("/api/status").json()["loop"]["estop_port"]["port"]
+    open_server.http.post("/api/reset")
+    page.route(f"http://127.0.0.1:{port}/**", lambda route: route.abort())
+    page.goto(open_server.url + "/")
+    page.wait_for_function("document.getElementById('status-line').textContent.includes('backend')", timeout=15_000)
+    page.click("#estop")
+    page.wait_for_function("document.body.innerText.includes('SAFE')", timeout=10_000)
+    status = open_server.http.get("/api/status").json()
+    assert status["safety"]["safe_state"] is True and status["safety"]["detail"] == "dashboard e-stop"
+
+    def last_write() -> str:  # the audit event follows the answer the page already has
+        audit = [e for e in open_server.http.get("/api/status").json()["events"] if e["kind"] == "write"]
+        return str(audit[-1]["cause"])
+
+    wait_for(lambda: last_write() == "POST /api/estop", 5.0, "the REST e-stop's audit event")
     assert open_server.http.post("/api/reset").json()["safe_state"] is False

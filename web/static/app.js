@@ -21,6 +21,7 @@ const ui = {
   previewSeq: 0,
   previewTimer: null,
   lastEventCount: -1,
+  estopPort: null,     // the e-stop port's number (GET /api/status loop.estop_port), null: none
 };
 
 // --- REST ---------------------------------------------------------------------------------
@@ -91,6 +92,8 @@ async function pollStatus() {
   $("status-line").textContent =
     "backend " + (st.backend || "?") + " · loop " + rate + " · overruns " + (st.overruns ?? "—") +
     (safety.safe_state ? " · safe state: " + (safety.cause || "") + (safety.detail ? " (" + safety.detail + ")" : "") : "");
+  const port = st.loop && st.loop.estop_port;
+  ui.estopPort = port && port.alive ? port.port : null;
   keepHeartbeat(st.heartbeat);
   const events = st.events || [];
   if (events.length !== ui.lastEventCount || (events.length && events[events.length - 1].t !== ui.lastEventT)) {
@@ -299,6 +302,33 @@ function renderVerdict(s, omega) {
 
 // --- safety buttons -----------------------------------------------------------------------
 
+// The e-stop goes to the e-stop port when the server has one: a process beside the loop, so it
+// does not wait behind this server's other requests (server/api/estop_port.py). When there is
+// none, or it does not answer 200 within a second, the same e-stop goes through POST /api/estop.
+async function estop() {
+  const body = { cause: "dashboard e-stop" };
+  if (ui.estopPort) {
+    const headers = { "Content-Type": "application/json" };
+    if (token()) headers.Authorization = "Bearer " + token();
+    const abort = new AbortController();
+    const timer = setTimeout(() => abort.abort(), 1000);
+    try {
+      const url = location.protocol + "//" + location.hostname + ":" + ui.estopPort + "/api/estop";
+      const res = await fetch(url, { method: "POST", headers, body: JSON.stringify(body), signal: abort.signal });
+      if (res.ok) {
+        showResult("apply-result", "E-stop: safe state (through the e-stop port)", "ok");
+        pollStatus();
+        return;
+      }
+    } catch (_) {
+      // unreachable, refused by CORS, or too slow: the REST path below
+    } finally {
+      clearTimeout(timer);
+    }
+  }
+  await post("/api/estop", body, "E-stop");
+}
+
 async function post(path, body, label) {
   const r = await api("POST", path, body);
   if (!r.ok) showResult("apply-result", label + " refused (" + r.status + "): " + detailText(r.data), "refused");
@@ -353,7 +383,7 @@ function init() {
   $("config-form").addEventListener("change", schedulePreview);
   $("revert").addEventListener("click", revertForm);
   $("sim-form").addEventListener("submit", applySim);
-  $("estop").addEventListener("click", () => post("/api/estop", { cause: "dashboard e-stop" }, "E-stop"));
+  $("estop").addEventListener("click", estop);
   $("reset").addEventListener("click", () => post("/api/reset", undefined, "Reset"));
   $("embed-view").addEventListener("click", embedView);
   window.addEventListener("resize", () => schedulePreview());

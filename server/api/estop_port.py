@@ -1,0 +1,405 @@
+"""The e-stop port: POST /api/estop in a small process of its own, beside the server.
+
+Through the server, an e-stop waits behind uvicorn's event loop and the interpreter lock it
+shares with every other request, the view and the experiments: p99 22–60 ms under the benchmark
+load, and no Python HTTP request through uvicorn beats p99 3–4.5 ms on this VM even idle
+(BENCHMARKS.md, benchmarks/http_floor.py). So `powersteer serve` also listens on a second port
+(settings.estop_port; default the REST port + 1) served by this process, which does nothing
+else: it takes the request, writes one packet on the e-stop wire (server/loop/estop_wire.py)
+and answers when the loop process says which tick wrote 0 N·m. The REST endpoint stays (the
+same e-stop, through the server).
+
+The rules are the REST app's (server/api/auth.py): the Host must name this server (DNS
+rebinding); a browser's Origin (or, without one, its Referer) must be the REST server's own
+origin — the dashboard's page — or a configured one; the bearer token when writes need one,
+a client's failures beyond 3 a second answered 429. CORS is opened to exactly those origins,
+so the dashboard's page may call it (with a preflight for its Authorization header) and no
+other page can.
+
+    POST /api/estop   optional JSON {"cause": "..."} (≤ 200 characters) → 200 {"estop": "applied",
+                      "applied_at_tick", "applied_mono_s", "received_mono_s"} (CLOCK_MONOTONIC s);
+                      503 when the loop did not answer within ANSWER_TIMEOUT_S (dead or stalled:
+                      the server's supervision and the drive's command timeout act then)
+    OPTIONS           a preflight from an allowed origin: 204; any other: 403
+    GET /healthz      200 while the wire to the loop is open
+
+One thread and one `select` over the listening socket, the wire and at most MAX_CLIENTS
+connections (each closed after IDLE_S idle); h11 parses HTTP/1.1. Where permitted the process
+runs at SCHED_FIFO just below the loop. It ends with its wire (its loop process ended: every
+loop process gets a port process of its own, on the same listening socket), with its parent,
+or on SIGTERM.
+
+`EstopPort` is the server's side: it binds the port once and starts a port process for each
+loop process (`LoopClient(estop_port=...)`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import h11
+
+from server.api.auth import AccessPolicy, FailedAttempts, token_matches
+from server.loop import estop_wire
+from server.loop.scheduling import set_realtime
+
+ANSWER_TIMEOUT_S = 0.5
+"""How long the port waits for the loop's answer before 503 (a healthy loop answers within ≈ 2 ticks)."""
+MAX_CLIENTS = 32
+"""Connections kept at once; beyond, the oldest is closed (a flood cannot hold the port)."""
+IDLE_S = 10.0
+"""A connection with no complete request for this long is closed."""
+MAX_BODY_BYTES = 1024
+MAX_HEADER_BYTES = 8192
+PARENT_CHECK_S = 0.2
+"""The select's longest sleep: how often the process checks that its parent lives."""
+RT_BELOW_LOOP = 5
+"""SCHED_FIFO priority below the loop's (the loop must never wait for this process)."""
+
+
+@dataclass(frozen=True)
+class PortRules:
+    """What the port process checks (JSON on its standard input: no secret in its argv).
+
+    Attributes:
+        hosts: the Host policy of this port (its own port number).
+        origins: the Origin policy: the REST server's own origin (its port) and configured ones.
+        token: the bearer token; token_required: writes need it.
+        parent_pid: the server's pid (the process ends when it is gone).
+        rt_priority: SCHED_FIFO priority to ask for (None: normal scheduling).
+    """
+
+    hosts: AccessPolicy
+    origins: AccessPolicy
+    token: str | None
+    token_required: bool
+    parent_pid: int
+    rt_priority: int | None = None
+
+    def to_json(self) -> str:
+        def policy(p: AccessPolicy) -> dict[str, Any]:
+            return {"own_hosts": sorted(p.own_hosts), "port": p.port, "any_ip_literal": p.any_ip_literal,
+                    "extra_origins": sorted(p.extra_origins)}
+
+        return json.dumps({"hosts": policy(self.hosts), "origins": policy(self.origins), "token": self.token,
+                           "token_required": self.token_required, "parent_pid": self.parent_pid,
+                           "rt_priority": self.rt_priority})
+
+    @classmethod
+    def from_json(cls, text: str) -> "PortRules":
+        doc = json.loads(text)
+
+        def policy(d: dict[str, Any]) -> AccessPolicy:
+            return AccessPolicy(frozenset(d["own_hosts"]), d["port"], bool(d["any_ip_literal"]), frozenset(d["extra_origins"]))
+
+        return cls(policy(doc["hosts"]), policy(doc["origins"]), doc["token"], bool(doc["token_required"]),
+                   int(doc["parent_pid"]), doc["rt_priority"])
+
+
+@dataclass
+class _Client:
+    sock: socket.socket
+    address: str
+    conn: h11.Connection = field(default_factory=lambda: h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEADER_BYTES))
+    last_active: float = field(default_factory=time.monotonic)
+    request: h11.Request | None = None
+    body: bytearray = field(default_factory=bytearray)
+
+
+class _Answer(Exception):
+    """A response decided while handling a request (status, JSON document, extra headers)."""
+
+    def __init__(self, status: int, doc: dict[str, Any], headers: list[tuple[str, str]] | None = None) -> None:
+        super().__init__(status)
+        self.status, self.doc, self.headers = status, doc, headers or []
+
+
+class PortServer:
+    """The process's whole work (see the module docstring); `serve()` returns when it should end."""
+
+    def __init__(self, listener: socket.socket, wire: socket.socket, rules: PortRules) -> None:
+        self.listener, self.wire, self.rules = listener, wire, rules
+        listener.setblocking(False)
+        self.clients: dict[socket.socket, _Client] = {}
+        self.failures = FailedAttempts()
+        self._next_id = 1
+        self.stop: str | None = None
+
+    def serve(self) -> str:
+        """Until the wire closes, the parent goes or SIGTERM; the reason."""
+        while self.stop is None:
+            ready, _, _ = select.select([self.listener, self.wire, *self.clients], [], [], PARENT_CHECK_S)
+            if os.getppid() != self.rules.parent_pid:
+                return "the server is gone"
+            for sock in ready:
+                if sock is self.wire:
+                    self._stray_answer()
+                elif sock is self.listener:
+                    self._accept()
+                elif sock in self.clients:
+                    self._receive(self.clients[sock])
+            now = time.monotonic()
+            for client in [c for c in self.clients.values() if now - c.last_active > IDLE_S]:
+                self._close(client)
+        for client in list(self.clients.values()):
+            self._close(client)
+        return self.stop
+
+    # --- connections -------------------------------------------------------------------------
+
+    def _accept(self) -> None:
+        try:
+            sock, address = self.listener.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        sock.setblocking(True)
+        sock.settimeout(1.0)  # a response is a few hundred bytes: a client that does not read them is dropped
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if len(self.clients) >= MAX_CLIENTS:
+            self._close(min(self.clients.values(), key=lambda c: c.last_active))
+        self.clients[sock] = _Client(sock, f"{address[0]}")
+
+    def _close(self, client: _Client) -> None:
+        self.clients.pop(client.sock, None)
+        try:
+            client.sock.close()
+        except OSError:
+            pass
+
+    def _receive(self, client: _Client) -> None:
+        try:
+            data = client.sock.recv(65536)
+        except OSError:
+            self._close(client)
+            return
+        client.last_active = time.monotonic()
+        try:
+            client.conn.receive_data(data)
+            while client.sock in self.clients:
+                event = client.conn.next_event()
+                if event is h11.NEED_DATA or event is h11.PAUSED:
+                    return
+                if isinstance(event, h11.Request):
+                    client.request, client.body = event, bytearray()
+                elif isinstance(event, h11.Data):
+                    client.body += event.data
+                    if len(client.body) > MAX_BODY_BYTES:
+                        self._respond(client, _Answer(413, {"detail": f"body over {MAX_BODY_BYTES} bytes"}), close=True)
+                        return
+                elif isinstance(event, h11.EndOfMessage):
+                    self._respond(client, self._handle(client))
+                    if client.conn.our_state is h11.MUST_CLOSE or client.conn.their_state is h11.MUST_CLOSE:
+                        self._close(client)
+                        return
+                    client.conn.start_next_cycle()
+                elif isinstance(event, h11.ConnectionClosed):
+                    self._close(client)
+                    return
+        except h11.RemoteProtocolError as exc:
+            if client.conn.our_state in (h11.IDLE, h11.SEND_RESPONSE):
+                self._respond(client, _Answer(400, {"detail": f"bad HTTP request: {exc}"}), close=True)
+            self._close(client)
+
+    def _respond(self, client: _Client, answer: _Answer, close: bool = False) -> None:
+        body = json.dumps(answer.doc).encode() if answer.status != 204 else b""
+        headers = [("content-type", "application/json"), ("content-length", str(len(body))), *answer.headers]
+        if close:
+            headers.append(("connection", "close"))
+        try:
+            out = client.conn.send(h11.Response(status_code=answer.status, headers=headers))
+            if body:
+                out += client.conn.send(h11.Data(data=body))
+            out += client.conn.send(h11.EndOfMessage())
+            client.sock.sendall(out)
+        except (OSError, h11.LocalProtocolError):
+            self._close(client)
+        if close:
+            self._close(client)
+
+    # --- requests ----------------------------------------------------------------------------
+
+    def _handle(self, client: _Client) -> _Answer:
+        request = client.request
+        assert request is not None
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in request.headers}
+        method, path = request.method.decode("latin-1"), request.target.decode("latin-1").split("?", 1)[0]
+        refusal = self.rules.hosts.host_refusal(headers.get("host"))
+        if refusal is not None:
+            return _Answer(403, {"detail": refusal})
+        origin = headers.get("origin")
+        cors = [("access-control-allow-origin", origin), ("vary", "Origin")] if origin and self.rules.origins.origin_ok(origin) else []
+        if path == "/healthz":
+            if method != "GET":
+                return _Answer(405, {"detail": "GET only"}, [("allow", "GET")])
+            return _Answer(200, {"status": "ok", "pid": os.getpid()}, cors)
+        if path != "/api/estop":
+            return _Answer(404, {"detail": "this port serves POST /api/estop (and GET /healthz) only"})
+        if method == "OPTIONS":
+            if not cors:
+                return _Answer(403, {"detail": f"Origin {origin!r} may not call the e-stop port"})
+            return _Answer(204, {}, [*cors, ("access-control-allow-methods", "POST"),
+                                     ("access-control-allow-headers", "authorization, content-type"),
+                                     ("access-control-max-age", "600")])
+        if method != "POST":
+            return _Answer(405, {"detail": "POST only"}, [("allow", "POST, OPTIONS")])
+        refusal = self.rules.origins.browser_refusal(origin, headers.get("referer"))
+        if refusal is not None:
+            return _Answer(403, {"detail": refusal})
+        if self.rules.token_required:
+            if self.failures.blocked(client.address):
+                return _Answer(429, {"detail": "too many failed token attempts; slow down"}, [("retry-after", "1"), *cors])
+            scheme, _, token = headers.get("authorization", "").partition(" ")
+            if not token_matches(self.rules.token, token.strip() if scheme.lower() == "bearer" else None):
+                self.failures.failed(client.address)
+                return _Answer(401, {"detail": "a valid bearer token is required for writes"},
+                               [("www-authenticate", "Bearer"), *cors])
+        try:
+            cause = _cause(bytes(client.body))
+        except ValueError as exc:
+            return _Answer(400, {"detail": str(exc)}, cors)
+        status, doc = self._estop(cause)
+        return _Answer(status, doc, cors)
+
+    def _estop(self, cause: str) -> tuple[int, dict[str, Any]]:
+        """One e-stop through the wire: (200, the loop's answer) or (503, why not)."""
+        request_id, self._next_id = self._next_id, (self._next_id + 1) & 0xFFFFFFFF
+        received = time.monotonic()
+        try:
+            self.wire.send(estop_wire.encode_request(request_id, f"e-stop port: {cause}"))
+        except OSError as exc:
+            self.stop = "the loop's wire is closed"
+            return 503, {"detail": f"the loop process is gone ({exc}); the server answers at /healthz"}
+        deadline = received + ANSWER_TIMEOUT_S
+        while (left := deadline - time.monotonic()) > 0:
+            ready, _, _ = select.select([self.wire], [], [], left)
+            if not ready:
+                break
+            packet = self.wire.recv(64)
+            if not packet:
+                self.stop = "the loop's wire is closed"
+                return 503, {"detail": "the loop process ended before it answered"}
+            answer = estop_wire.decode_answer(packet)
+            if answer is not None and answer[0] == request_id:
+                return 200, {"estop": "applied", "applied_at_tick": answer[1], "applied_mono_s": answer[2],
+                             "received_mono_s": received}
+        return 503, {"detail": f"the loop did not acknowledge the e-stop within {ANSWER_TIMEOUT_S:g} s (stalled?); "
+                               "it may still apply it: check GET /api/status"}
+
+    def _stray_answer(self) -> None:
+        """An answer nobody waits for (its request timed out), or the wire's end-of-file."""
+        try:
+            packet = self.wire.recv(64)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            packet = b""
+        if not packet:
+            self.stop = "the loop's wire is closed (the loop process ended)"
+
+
+def _cause(body: bytes) -> str:
+    """The cause in an optional JSON body {"cause": str}; ValueError with the reason otherwise."""
+    if not body.strip():
+        return "operator"
+    try:
+        doc = json.loads(body)
+    except ValueError:
+        raise ValueError("the body must be JSON: {\"cause\": \"...\"} (or empty)") from None
+    if not isinstance(doc, dict) or set(doc) - {"cause"}:
+        raise ValueError("the body may only have the field \"cause\"")
+    cause = doc.get("cause", "operator")
+    if not isinstance(cause, str) or len(cause) > estop_wire.MAX_CAUSE_BYTES:
+        raise ValueError(f"cause must be a string of at most {estop_wire.MAX_CAUSE_BYTES} characters")
+    return cause or "operator"
+
+
+class EstopPort:
+    """The server's side: the listening socket (bound once) and a port process per loop process.
+
+    Args:
+        host, port: where to listen (port 0: an ephemeral port; see `port`).
+        rules_for: the rules, given the port actually bound.
+    """
+
+    def __init__(self, host: str, port: int, rules_for: Any) -> None:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.listener = socket.socket(family, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.listener.bind((host, port))
+            self.listener.listen(64)
+        except OSError:
+            self.listener.close()
+            raise
+        self.host, self.port = host, int(self.listener.getsockname()[1])
+        self.rules: PortRules = rules_for(self.port)
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/api/estop"
+
+    def command(self, wire_fd: int) -> tuple[list[str], list[int], bytes]:
+        """How to start a port process on the listening socket and a loop process's wire end
+        `wire_fd`: (argv, descriptors to pass, standard input). `LoopClient` starts it beside
+        each loop process, as it starts the loop process."""
+        listen_fd = self.listener.fileno()
+        argv = [sys.executable, "-m", "server.api.estop_port", "--listen-fd", str(listen_fd), "--wire-fd", str(wire_fd)]
+        return argv, [listen_fd, wire_fd], self.rules.to_json().encode()
+
+    def refuse_waiting(self) -> int:
+        """Answer 503 to every connection made while no port process ran (before the first loop
+        process, or between a loop process's end and the next): there was no loop to stop, and
+        an e-stop applied now would come after whatever the operator did since (a reset, say).
+        Called before each port process starts; returns how many were refused."""
+        refused = 0
+        while select.select([self.listener], [], [], 0)[0]:
+            try:
+                sock, _ = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                break
+            with sock:
+                sock.settimeout(0.1)
+                try:
+                    sock.sendall(_REFUSED_WHILE_DOWN)
+                except OSError:
+                    pass
+            refused += 1
+        return refused
+
+    def close(self) -> None:
+        self.listener.close()
+
+
+_REFUSED_BODY = json.dumps({"detail": "no loop process was running when this e-stop came in; nothing was applied"}).encode()
+_REFUSED_WHILE_DOWN = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\n"
+                       b"content-length: " + str(len(_REFUSED_BODY)).encode() + b"\r\nconnection: close\r\n\r\n" + _REFUSED_BODY)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m server.api.estop_port")
+    parser.add_argument("--listen-fd", type=int, required=True)
+    parser.add_argument("--wire-fd", type=int, required=True)
+    args = parser.parse_args(argv)
+    rules = PortRules.from_json(sys.stdin.read())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the terminal is the server's to handle
+    server = PortServer(socket.socket(fileno=args.listen_fd), socket.socket(fileno=args.wire_fd), rules)
+    signal.signal(signal.SIGTERM, lambda *_: setattr(server, "stop", "SIGTERM"))
+    if rules.rt_priority is not None:
+        set_realtime(max(1, rules.rt_priority - RT_BELOW_LOOP))
+    server.serve()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
