@@ -121,10 +121,15 @@ def run(url: str, token: str, shm_name: str, count: int, seed: int, estop_url: s
                 assisting(http, ring)
                 time.sleep(rng.uniform(0.1, 0.3))
                 row0 = ring.count
-                ticks0 = int(shm.live[shm_words.W_TICKS])
                 watch = RowWatch(ring, row0, lambda safe, assist: safe >= 0.5 and assist == 0.0)
                 watch.start()
-                t0, t_answer, status, body = raw.request("POST", target.path, {"cause": "benchmark e-stop"})
+                mark: dict[str, int] = {}
+
+                def note_ticks() -> None:  # the tick count at the request's start, not before the watch's start
+                    mark["ticks0"] = int(shm.live[shm_words.W_TICKS])
+
+                t0, t_answer, status, body = raw.request("POST", target.path, {"cause": "benchmark e-stop"}, before_send=note_ticks)
+                ticks0 = mark["ticks0"]
                 watch.join()
                 body = body if status == 200 and isinstance(body, dict) else {}
                 if status != 200 or body.get("applied_mono_s") is None or watch.index is None:

@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,11 +37,15 @@ class RawHttp:
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.headers = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
 
-    def request(self, method: str, path: str, body: Any = None) -> tuple[float, float, int, Any]:
-        """(monotonic s when the request was written, when its answer was read, status, JSON body or None)."""
+    def request(self, method: str, path: str, body: Any = None,
+                before_send: Callable[[], None] | None = None) -> tuple[float, float, int, Any]:
+        """(monotonic s when the request was written, when its answer was read, status, JSON body or
+        None); `before_send` runs just before that moment (to note something at the same instant)."""
         data = b"" if body is None else json.dumps(body).encode()
         head = (f"{method} {path} HTTP/1.1\r\nHost: {self.host}\r\n{self.headers}"
                 f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n").encode()
+        if before_send is not None:
+            before_send()
         sent = time.monotonic()
         self.sock.sendall(head + data)
         buf = b""

@@ -15,7 +15,8 @@ laptop's browser opens can send requests to 127.0.0.1.
   browser sends no Origin, whose Referer — is not this server's own origin (or a configured
   one) is refused: a page from elsewhere cannot send the bodiless cross-site POST that browsers
   send without a preflight. Requests with neither header (scripts, curl, httpx) are not
-  browser-driven and keep working, under the token rule. CORS is never opened.
+  browser-driven and keep working, under the token rule. CORS is never opened by the REST app
+  (the e-stop port, server/api/estop_port.py, opens it to the server's own origin only).
 """
 
 from __future__ import annotations
