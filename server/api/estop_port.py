@@ -14,7 +14,9 @@ rebinding); a browser's Origin (or, without one, its Referer) must be the REST s
 origin — the dashboard's page — or a configured one; the bearer token when writes need one,
 a client's failures beyond 3 a second answered 429. CORS is opened to exactly those origins,
 so the dashboard's page may call it (with a preflight for its Authorization header) and no
-other page can.
+other page can. Every e-stop it passes on is an audit event "write" (route "POST /api/estop
+(e-stop port)", the client, whether a token was sent, the Origin, the cause), recorded by the
+loop with the e-stop: like the REST app's writes, it reaches the recording of a run in progress.
 
     POST /api/estop   optional JSON {"cause": "..."} (≤ 200 characters) → 200 {"estop": "applied",
                       "applied_at_tick", "applied_mono_s", "received_mono_s"} (CLOCK_MONOTONIC s);
@@ -58,6 +60,8 @@ MAX_CLIENTS = 32
 IDLE_S = 10.0
 """A connection with no complete request for this long is closed."""
 MAX_BODY_BYTES = 1024
+MAX_CAUSE_CHARS = 200
+"""As the REST route's EstopIn.cause."""
 MAX_HEADER_BYTES = 8192
 PARENT_CHECK_S = 0.2
 """The select's longest sleep: how often the process checks that its parent lives."""
@@ -108,6 +112,9 @@ class PortRules:
 class _Client:
     sock: socket.socket
     address: str
+    """The client's IP address (failed token attempts are counted per address)."""
+    peer: str
+    """address:port."""
     conn: h11.Connection = field(default_factory=lambda: h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEADER_BYTES))
     last_active: float = field(default_factory=time.monotonic)
     request: h11.Request | None = None
@@ -165,7 +172,7 @@ class PortServer:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         if len(self.clients) >= MAX_CLIENTS:
             self._close(min(self.clients.values(), key=lambda c: c.last_active))
-        self.clients[sock] = _Client(sock, f"{address[0]}")
+        self.clients[sock] = _Client(sock, str(address[0]), f"{address[0]}:{address[1]}")
 
     def _close(self, client: _Client) -> None:
         self.clients.pop(client.sock, None)
@@ -265,15 +272,18 @@ class PortServer:
             cause = _cause(bytes(client.body))
         except ValueError as exc:
             return _Answer(400, {"detail": str(exc)}, cors)
-        status, doc = self._estop(cause)
+        # the same detail as the REST app's audit of its writes (server/api/guard.py WriteAudit)
+        audit = json.dumps({"client": client.peer, "token_sent": "authorization" in headers, "origin": origin,
+                            "change": {"cause": cause}})
+        status, doc = self._estop(cause, audit)
         return _Answer(status, doc, cors)
 
-    def _estop(self, cause: str) -> tuple[int, dict[str, Any]]:
+    def _estop(self, cause: str, audit: str) -> tuple[int, dict[str, Any]]:
         """One e-stop through the wire: (200, the loop's answer) or (503, why not)."""
         request_id, self._next_id = self._next_id, (self._next_id + 1) & 0xFFFFFFFF
         received = time.monotonic()
         try:
-            self.wire.send(estop_wire.encode_request(request_id, f"e-stop port: {cause}"))
+            self.wire.send(estop_wire.encode_request(request_id, f"e-stop port: {cause}", audit))
         except OSError as exc:
             self.stop = "the loop's wire is closed"
             return 503, {"detail": f"the loop process is gone ({exc}); the server answers at /healthz"}
@@ -316,8 +326,8 @@ def _cause(body: bytes) -> str:
     if not isinstance(doc, dict) or set(doc) - {"cause"}:
         raise ValueError("the body may only have the field \"cause\"")
     cause = doc.get("cause", "operator")
-    if not isinstance(cause, str) or len(cause) > estop_wire.MAX_CAUSE_BYTES:
-        raise ValueError(f"cause must be a string of at most {estop_wire.MAX_CAUSE_BYTES} characters")
+    if not isinstance(cause, str) or len(cause) > MAX_CAUSE_CHARS:
+        raise ValueError(f"cause must be a string of at most {MAX_CAUSE_CHARS} characters")
     return cause or "operator"
 
 

@@ -12,7 +12,9 @@ A `socket.socketpair(AF_UNIX, SOCK_SEQPACKET)`: one packet is one message, never
 merged, and either end sees the other's end as end-of-file (the loop gone: the port answers
 503; the port gone: nothing changes for the loop).
 
-    request  (port → loop): u32 id, then the cause, UTF-8 (at most MAX_CAUSE_BYTES)
+    request  (port → loop): u32 id, the cause (UTF-8, at most MAX_CAUSE_BYTES), NUL, the audit
+             detail (JSON text, at most MAX_AUDIT_BYTES: who sent it; the loop records it as a
+             "write" event, as the REST app's audit does for its routes)
     answer   (loop → port): u32 id, i64 tick, f64 applied CLOCK_MONOTONIC s
 """
 
@@ -21,11 +23,12 @@ from __future__ import annotations
 import socket
 import struct
 
-MAX_CAUSE_BYTES = 200
+MAX_CAUSE_BYTES = 1024
 """The cause recorded with the e-stop event (longer text is cut)."""
+MAX_AUDIT_BYTES = 1024
 _REQUEST = struct.Struct("<I")
 _ANSWER = struct.Struct("<Iqd")
-PACKET_BYTES = _REQUEST.size + MAX_CAUSE_BYTES
+PACKET_BYTES = _REQUEST.size + MAX_CAUSE_BYTES + 1 + MAX_AUDIT_BYTES
 
 
 def pair() -> tuple[socket.socket, socket.socket]:
@@ -33,16 +36,20 @@ def pair() -> tuple[socket.socket, socket.socket]:
     return socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
 
 
-def encode_request(request_id: int, cause: str) -> bytes:
-    return _REQUEST.pack(request_id & 0xFFFFFFFF) + cause.encode("utf-8", "replace")[:MAX_CAUSE_BYTES]
+def encode_request(request_id: int, cause: str, audit: str = "") -> bytes:
+    def text(value: str, limit: int) -> bytes:
+        return value.encode("utf-8", "replace").replace(b"\x00", b"")[:limit]
+
+    return _REQUEST.pack(request_id & 0xFFFFFFFF) + text(cause, MAX_CAUSE_BYTES) + b"\x00" + text(audit, MAX_AUDIT_BYTES)
 
 
-def decode_request(packet: bytes) -> tuple[int, str] | None:
-    """(id, cause), or None for a packet too short to be a request."""
+def decode_request(packet: bytes) -> tuple[int, str, str] | None:
+    """(id, cause, audit detail), or None for a packet too short to be a request."""
     if len(packet) < _REQUEST.size:
         return None
     (request_id,) = _REQUEST.unpack_from(packet)
-    return request_id, packet[_REQUEST.size:].decode("utf-8", "replace")
+    cause, _, audit = packet[_REQUEST.size:].partition(b"\x00")
+    return request_id, cause.decode("utf-8", "replace"), audit.decode("utf-8", "replace")
 
 
 def encode_answer(request_id: int, tick: int, applied_mono_s: float) -> bytes:
@@ -72,9 +79,9 @@ class LoopEnd:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def take(self) -> list[str]:
-        """The causes of the e-stops waiting (their ids kept for `answer`)."""
-        causes: list[str] = []
+    def take(self) -> list[tuple[str, str]]:
+        """(cause, audit detail) of the e-stops waiting (their ids kept for `answer`)."""
+        causes: list[tuple[str, str]] = []
         while self.open:
             try:
                 packet = self.sock.recv(PACKET_BYTES)
@@ -89,7 +96,7 @@ class LoopEnd:
             request = decode_request(packet)
             if request is not None:
                 self._unanswered.append(request[0])
-                causes.append(request[1])
+                causes.append((request[1], request[2]))
         return causes
 
     @property

@@ -59,6 +59,8 @@ SLACK_BUDGET_S = 0.0004
 """Commands arriving in the wait before a tick are applied at once while this much of the wait
 is left (an accepted configuration: ≈ 0.14 ms to unpickle + ≈ 0.21 ms to retune on a quiet core);
 later ones at the tick's start, before its read."""
+ESTOP_PORT_ROUTE = "POST /api/estop (e-stop port)"
+"""The route of an e-stop port's audit event (the REST app's write events name their route)."""
 PARENT_CHECK_EVERY_TICKS = 100
 """How often the loop checks that its parent still lives (besides the pipe's end-of-file)."""
 STOP_GRACE_S = 0.05
@@ -232,10 +234,12 @@ class _Supervision:
         return bool(self.unwritten) or (self.wire is not None and self.wire.pending)
 
     def take_estops(self) -> None:
-        """The e-stop port's e-stops, first (one non-blocking receive when there are none)."""
+        """The e-stop port's e-stops, first (one non-blocking receive when there are none), each
+        with its audit event (who sent it)."""
         if self.wire is not None:
-            for cause in self.wire.take():
+            for cause, audit in self.wire.take():
                 self.engine.apply(m.Estop(cause))
+                self.engine.record("write", ESTOP_PORT_ROUTE, audit)
 
     def take_commands(self) -> None:
         """The e-stop port's e-stops, then up to MAX_COMMANDS_PER_TICK waiting messages; note EOF

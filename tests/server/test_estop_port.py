@@ -41,6 +41,11 @@ def _safe(live: LiveServer) -> bool:
     return bool(live.client.get("/api/state").json()["safe_state"])
 
 
+def _port_audits(live: LiveServer) -> int:
+    return sum(1 for e in live.client.get("/api/status").json()["events"]
+               if e["kind"] == "write" and e["cause"] == "POST /api/estop (e-stop port)")
+
+
 def _assisting(live: LiveServer) -> None:
     assert live.client.post("/api/reset", headers=AUTH).json()["safe_state"] is False
     status = live.client.get("/api/status").json()
@@ -59,6 +64,12 @@ def test_an_estop_on_the_port_latches_the_safe_state_with_its_cause(server: Live
     status = server.client.get("/api/status").json()
     assert status["safety"]["safe_state"] is True and status["safety"]["cause"] == "estop"
     assert status["safety"]["detail"] == "e-stop port: pedal"
+    # and an audit event, as the REST app writes for its routes: who sent it, with which cause
+    audit = [e for e in status["events"] if e["kind"] == "write"][-1]
+    assert audit["cause"] == "POST /api/estop (e-stop port)"
+    detail = json.loads(audit["detail"])
+    assert detail["client"].startswith("127.0.0.1:") and detail["token_sent"] is True
+    assert detail["origin"] is None and detail["change"] == {"cause": "pedal"}
     # the tick it names is the first in the safe state, at 0 N·m (the module's first loop process:
     # its tick k is row k of the client's ring)
     assert server.client.get("/api/status").json()["loop"]["instance"] == 1
@@ -86,12 +97,14 @@ def test_a_refused_estop_changes_nothing(server: LiveServer, headers: dict[str, 
     url = _port_url(server)
     _assisting(server)
     time.sleep(0.35)  # the failure limiter forgets the previous test's attempts (one second)
+    audits = _port_audits(server)
     r = httpx.post(url, json={"cause": "x"}, headers=headers)
     assert r.status_code == status, r.text
     assert "detail" in r.json()
     if status == 401:
         assert r.headers["www-authenticate"] == "Bearer"
     assert not _safe(server)
+    assert _port_audits(server) == audits  # nothing passed on, nothing recorded as a write
     time.sleep(0.7)
 
 
