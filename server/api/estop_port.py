@@ -121,12 +121,13 @@ class _Client:
     body: bytearray = field(default_factory=bytearray)
 
 
-class _Answer(Exception):
+@dataclass(frozen=True)
+class _Answer:
     """A response decided while handling a request (status, JSON document, extra headers)."""
 
-    def __init__(self, status: int, doc: dict[str, Any], headers: list[tuple[str, str]] | None = None) -> None:
-        super().__init__(status)
-        self.status, self.doc, self.headers = status, doc, headers or []
+    status: int
+    doc: dict[str, Any]
+    headers: list[tuple[str, str]] = field(default_factory=list)
 
 
 class PortServer:

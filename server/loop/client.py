@@ -22,7 +22,6 @@ process, latched in the safe state (cause "startup"); a second reset leaves it.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import itertools
 import logging
 import os
@@ -236,6 +235,7 @@ class LoopClient:
     def _spawn(self, start_latched: str | None) -> None:
         self._instance += 1
         o = self.options
+        wire_loop, wire_port = estop_wire.pair() if self._estop_port is not None else (None, None)
         spec = LoopSpec(
             backend=o.backend, backend_options=dict(o.backend_options),
             config=self._preparer.prepare(self._target_config), limits=self._target_limits,
@@ -244,10 +244,8 @@ class LoopClient:
             heartbeat_timeout_s=o.heartbeat_timeout_s, supervision=o.supervision,
             gap_policy=o.gap_policy, start_latched=start_latched, rt_priority=o.rt_priority, cpu=o.cpu,
             lock_memory=o.lock_memory, gc_mode=o.gc_mode, spin_s=o.spin_s,
+            estop_fd=wire_loop.fileno() if wire_loop is not None else None,
         )
-        wire_loop, wire_port = estop_wire.pair() if self._estop_port is not None else (None, None)
-        if wire_loop is not None:
-            spec = dataclasses.replace(spec, estop_fd=wire_loop.fileno())
         ours, theirs = socket.socketpair()
         try:
             process = subprocess.Popen(

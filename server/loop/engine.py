@@ -75,7 +75,7 @@ class LoopEngine:
         self.elapsed_periods = 0
         """Missed periods a simulated bike lived through (elapse)."""
         self.dropped_periods = 0
-        """Missed periods beyond MAX_ELAPSE_PERIODS at once: the simulated bike's time lost them."""
+        """Missed periods beyond max_elapse_periods at once: the simulated bike's time lost them."""
         live = shm.live
         live[shm_words.W_PID] = os.getpid()
         live[shm_words.W_TICKS] = 0.0
@@ -129,10 +129,7 @@ class LoopEngine:
             applied = core.fail_safe(dt_s)
             self.loop_error = repr(exc)
             result = TickResult(applied, telemetry_row(None, math.nan, math.nan, applied, True), True)
-        try:
-            self.backend.write(result.applied_nm)
-        except Exception as exc:  # noqa: BLE001
-            core.enter_safe_state(SafeCause.BACKEND_ERROR, f"write() raised {exc!r}", inputs.wall_t, None)
+        self._write(result.applied_nm, inputs.wall_t)
         shm = self.shm
         shm.telemetry.append(result.row)
         self._ticks += 1
@@ -156,10 +153,14 @@ class LoopEngine:
 
     def write_zero(self) -> None:
         """0 N·m to the drive between ticks (an e-stop: the next tick, in the safe state, writes 0 too)."""
+        self._write(0.0, time.time())
+
+    def _write(self, torque_nm: float, wall_t: float) -> None:
+        """The command to the drive; a backend that raises is a safe-state cause, not a crash."""
         try:
-            self.backend.write(0.0)
+            self.backend.write(torque_nm)
         except Exception as exc:  # noqa: BLE001
-            self.core.enter_safe_state(SafeCause.BACKEND_ERROR, f"write() raised {exc!r}", time.time(), None)
+            self.core.enter_safe_state(SafeCause.BACKEND_ERROR, f"write() raised {exc!r}", wall_t, None)
 
     def publish_status_if_due(self) -> None:
         """`publish_status` when something changed or every PUBLISH_EVERY_TICKS ticks. The loop

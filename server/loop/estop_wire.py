@@ -5,8 +5,9 @@ under the benchmark load, and any request through uvicorn costs 3–4.5 ms at p9
 (benchmarks/http_floor.py). So the e-stop has a second path that bypasses the server: the
 e-stop port process (server/api/estop_port.py) takes the request and writes one packet here;
 the loop process waits on this socket beside its command channel, applies the e-stop at once
-(in its wait, or at the next tick's start) and, after the write of the tick that applied it
-(0 N·m from that tick on), answers with that tick and the moment.
+(in its wait, writing 0 N·m to the drive then, or at the next tick's start) and, after the next
+tick's write, answers with that tick (the first in the safe state) and the moment 0 N·m was
+first written.
 
 A `socket.socketpair(AF_UNIX, SOCK_SEQPACKET)`: one packet is one message, never split or
 merged, and either end sees the other's end as end-of-file (the loop gone: the port answers

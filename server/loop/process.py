@@ -233,19 +233,19 @@ class _Supervision:
     def _estops_unanswered(self) -> bool:
         return bool(self.unwritten) or (self.wire is not None and self.wire.pending)
 
-    def take_estops(self) -> None:
-        """The e-stop port's e-stops, first (one non-blocking receive when there are none), each
-        with its audit event (who sent it)."""
-        if self.wire is not None:
-            for cause, audit in self.wire.take():
-                self.engine.apply(m.Estop(cause))
-                self.engine.record("write", ESTOP_PORT_ROUTE, audit)
-
     def take_commands(self) -> None:
-        """The e-stop port's e-stops, then up to MAX_COMMANDS_PER_TICK waiting messages; note EOF
-        (the server is gone)."""
-        self.take_estops()
-        conn, engine = self.conn, self.engine
+        """The e-stop port's e-stops (each with its audit event: who sent it), then up to
+        MAX_COMMANDS_PER_TICK waiting messages; note EOF (the server is gone)."""
+        conn, engine, wire = self.conn, self.engine, self.wire
+        if wire is not None and wire.open:
+            # one select for both channels: a receive on an empty wire costs an exception per tick
+            ready, _, _ = select.select([conn, wire], [], [], 0)
+            if wire in ready:
+                for cause, audit in wire.take():
+                    engine.apply(m.Estop(cause))
+                    engine.record("write", ESTOP_PORT_ROUTE, audit)
+            if conn not in ready:
+                return
         for _ in range(MAX_COMMANDS_PER_TICK):
             try:
                 if not conn.poll(0):
