@@ -2,7 +2,7 @@
 
 Through the server, an e-stop waits behind uvicorn's event loop and the interpreter lock it
 shares with every other request, the view and the experiments: p99 22–60 ms under the benchmark
-load, and no Python HTTP request through uvicorn beats p99 3–4.5 ms on this VM even idle
+load, and a bare FastAPI request through uvicorn measured p99 1.6–4.5 ms on this VM, idle
 (BENCHMARKS.md, benchmarks/http_floor.py). So `powersteer serve` also listens on a second port
 (settings.estop_port; default the REST port + 1) served by this process, which does nothing
 else: it takes the request, writes one packet on the e-stop wire (server/loop/estop_wire.py)

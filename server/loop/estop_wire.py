@@ -1,7 +1,7 @@
 """The e-stop wire: a socket of its own between the e-stop port process and the loop process.
 
 An e-stop that waits behind the server's event loop and interpreter lock took 22–60 ms at p99
-under the benchmark load, and any request through uvicorn costs 3–4.5 ms at p99 on this VM
+under the benchmark load, and a bare FastAPI request through uvicorn measured 1.6–4.5 ms at p99 on this VM, idle
 (benchmarks/http_floor.py). So the e-stop has a second path that bypasses the server: the
 e-stop port process (server/api/estop_port.py) takes the request and writes one packet here;
 the loop process waits on this socket beside its command channel, applies the e-stop at once
