@@ -382,12 +382,12 @@ class LoopClient:
             fut = self._pending.pop(seq, None)
             if fut is not None and not fut.done():
                 fut.set_exception(LoopUnavailable("the loop process ended before it applied the change"))
-        self._reap_estop_port()  # it ended with the loop's end of its wire
         how = f"killed by signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
         self._exit = {"exit_code": code, "how": how, "t": time.time()}
         if not self._stopping:
             self.events.add("loop_died", "loop_process", f"loop process {process.pid} ended ({how}); the drive's "
                             "command timeout zeroes the motor; POST /api/reset starts a new loop, latched")
+        self._reap_estop_port()  # it ends with the loop's end of its wire; after the news, which must not wait
 
     # --- supervision: heartbeat + events -----------------------------------------------------
 

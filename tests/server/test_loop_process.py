@@ -289,6 +289,9 @@ def test_kill_9_of_the_loop_process() -> None:
         os.kill(pid, signal.SIGKILL)
         wait_for(lambda: not client.alive, 2.0, "death noticed")
         assert not client.healthy()
+        # not alive is the channel's end-of-file at once; the exit status follows once the kernel has
+        # torn the process down (tens of ms on this VM)
+        wait_for(lambda: client.status_snapshot()["loop"]["exit"] is not None, 5.0, "the exit status")
         status = client.status_snapshot()
         assert status["running"] is False and status["loop"]["alive"] is False
         assert status["loop"]["exit"]["how"] == "killed by signal SIGKILL"
