@@ -11,7 +11,7 @@ open-loop (GET state, GET status, GET state, GET status, PATCH ω_c within ±10 
 which the stability guard accepts). Parts, in this order:
 
 1. Machine probes (benchmarks/pacing_probe.py): a bare sleep+spin 1 kHz loop (the loop's own
-   ClockPacer, an empty tick) in a fresh process with normal scheduling, and the same under
+   ClockPacer, catching up to 4 periods as it does for the simulated bike, an empty tick) in a fresh process with normal scheduling, and the same under
    SCHED_FIFO 50 — before the variants and again at the end (the machine's tail changes by the hour).
    Beside them the HTTP floor (benchmarks/http_floor.py): a bare FastAPI POST over a raw socket,
    what any request costs here before powersteer code runs — the e-stop over REST's floor.
@@ -33,10 +33,9 @@ which the stability guard accepts). Parts, in this order:
 
 Definitions (controller/timing.py, server/loop/pacing.py): lateness = tick start − its deadline;
 a late tick starts more than one period (1 ms) after its deadline; an overrun is a tick that ended
-after the next deadline (the pacer then skips the missed cycles, counted as missed cycles); the
-simulated bike lives through the missed periods with the command held (up to 4 at once, the gap
-policy's hold: a real bike's time runs on while its controller is late), so simulated time / wall
-time falls below 1 only by the periods dropped beyond that bound. Clock: CLOCK_MONOTONIC throughout (the loop's perf_counter and monotonic, this
+after the next deadline (counted as missed cycles); the simulated bike's pacer then catches up,
+the owed ticks run back to back (up to 4 periods behind, the gap policy's hold), and skips only
+what a longer stall left, so simulated time / wall time falls below 1 only by those dropped periods. Clock: CLOCK_MONOTONIC throughout (the loop's perf_counter and monotonic, this
 process's, the e-stop acknowledgement's applied_mono_s).
 
 The bars (issue 11): with the default variant under the load, lateness p99 ≤ 100 µs and overruns
@@ -68,6 +67,7 @@ from benchmarks import supervision  # noqa: E402
 from benchmarks.common import REPO, Bar, cpu_times, finish, now_utc, parser, steal_fraction  # noqa: E402
 from benchmarks import http_floor  # noqa: E402
 from benchmarks.pacing_probe import PERIOD_S, summarise  # noqa: E402
+from controller.loop import SensorGapPolicy  # noqa: E402
 from benchmarks.serve_load import LoadSpec, ServerProcess, become_subreaper, live_mark, offered_load, sim_over_wall  # noqa: E402
 
 VARIANTS = ("default", "no_rt", "loop_cpu", "no_lock_memory", "loop_gc_off", "loop_gc_on")
@@ -90,7 +90,9 @@ def variant_args(name: str, loop_cpu: int) -> list[str]:
 
 def run_probe(seconds: float, fifo: int | None, raw: Path) -> dict[str, Any]:
     """benchmarks/pacing_probe.py in a fresh process; its figures (s), its raw lateness saved at `raw`."""
-    cmd = [sys.executable, "-m", "benchmarks.pacing_probe", "--seconds", str(seconds), "--raw", str(raw)]
+    # paced as the loop paces the simulated bike it is compared with: catching up to the gap policy's hold
+    catch_up = round(SensorGapPolicy().hold_s / PERIOD_S)
+    cmd = [sys.executable, "-m", "benchmarks.pacing_probe", "--seconds", str(seconds), "--catch-up", str(catch_up), "--raw", str(raw)]
     if fifo is not None:
         cmd += ["--fifo", str(fifo)]
     out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=seconds + 60, check=True)

@@ -50,13 +50,6 @@ class BikeIO(abc.ABC):
     def close(self) -> None:
         """Release the hardware; afterwards the motor is commanded to zero torque where possible."""
 
-    def elapse(self, periods: int) -> int:
-        """`periods` controller periods passed without a tick (the loop missed them): the bike
-        lived through them with the last command held, as the drive holds it. A real bike does
-        that by itself (nothing to do: 0); a simulated one integrates them. Returns how many
-        periods it simulated. Never raises."""
-        return 0
-
     @property
     def counters(self) -> BackendCounters:
         return BackendCounters()

@@ -475,15 +475,6 @@ class SimBike(BikeIO):
         with self._lock:
             return self._sample(kn.sim_read(self._state, self._params, self._rider_array, self._table))
 
-    def elapse(self, periods: int) -> int:
-        """Live through `periods` periods the loop missed, T_M held (≈ 3 µs each): the bike's
-        time keeps the wall clock's, as a real bike's does while its controller is late."""
-        with self._lock:
-            state, params, rider, table = self._state, self._params, self._rider_array, self._table
-            for _ in range(max(int(periods), 0)):
-                kn.sim_read(state, params, rider, table)
-        return max(int(periods), 0)
-
     def write(self, motor_torque_nm: float) -> None:
         """Hold T_M (N·m) over the coming period; a non-finite command is taken as zero."""
         with self._lock:

@@ -224,7 +224,7 @@ class StatusOut(BaseModel):
     fault_counts: dict[str, int] = Field(description="Safe-state entries per cause since start.")
     nonfinite_resets: int
     saturated_ticks: int = Field(description="Ticks where the limiter changed the law's command.")
-    sim_missed_periods: dict[str, int] | None = Field(None, description="Simulated bike: periods the loop missed (overruns) that the bike lived through with the command held (lived_through), and those beyond 4 at once (SensorGapPolicy.hold_s) that its time lost (dropped).")
+    sim_missed_periods: dict[str, int] | None = Field(None, description="Simulated bike: periods the loop missed (overruns) and caught up, its ticks run late back to back (caught_up), and those of stalls beyond 4 periods (SensorGapPolicy.hold_s) that were skipped, lost to the bike's time (dropped).")
     backend_counters: dict[str, Any]
     last_unusable_detail: str
     heartbeat: HeartbeatOut

@@ -66,16 +66,18 @@ class LoopEngine:
         self._events_seen = core.events.total
         self._ticks = 0
         self._last_t_s = math.nan
-        self.max_elapse_periods = max(1, round(core.gap_policy.hold_s / self.period_s))
-        """A simulated bike lives through at most this many missed periods at once: as long as a
-        real bike's controller holds its command over a sensor gap (SensorGapPolicy.hold_s, 4 ms).
-        A longer stall of the loop (the machine's worst, a stopped process) is not caught up: its
-        periods are dropped (counted) and the bike's time falls behind the wall clock by them —
-        living through 30 ms of a held command at once kicked the DOB into an oscillation."""
-        self.elapsed_periods = 0
-        """Missed periods a simulated bike lived through (elapse)."""
+        self.catch_up_periods = max(1, round(core.gap_policy.hold_s / self.period_s)) if self.paced_by_simulation else 0
+        """How many periods a simulated bike's loop may run behind the wall clock, catching up
+        tick by tick (server/loop/pacing.py): as long as a real bike's controller holds its
+        command over a sensor gap (SensorGapPolicy.hold_s, 4 ms). A longer stall (the machine's
+        worst, a stopped process) is not caught up: the bike's time falls behind by it. 0 for
+        real hardware, whose missed cycles are skipped. (Living through missed periods with the
+        command held instead, the DOB stepped once for several periods of the bike: under a
+        steady overrun the forced test configuration latched the oscillation monitor within 3 s.)"""
+        self.caught_up_periods = 0
+        """Missed periods a simulated bike's loop caught up (ticks run late, back to back)."""
         self.dropped_periods = 0
-        """Missed periods beyond max_elapse_periods at once: the simulated bike's time lost them."""
+        """Missed periods beyond catch_up_periods: skipped, lost to a simulated bike's time."""
         live = shm.live
         live[shm_words.W_PID] = os.getpid()
         live[shm_words.W_TICKS] = 0.0
@@ -97,21 +99,12 @@ class LoopEngine:
         except Exception as exc:  # noqa: BLE001 - a backend bug must not stop the loop
             return None, f"read() raised {exc!r}"
 
-    def elapse(self, missed: int) -> int:
-        """The periods a tick overran (`missed`, from the pacer), lived through by a simulated
-        bike with its command held, so its time keeps the wall clock's: how many it simulated
-        (0 for real hardware, whose time runs by itself, and when free-running)."""
-        if missed <= 0 or not self.paced_by_simulation or self.free_run:
-            return 0
-        n = min(missed, self.max_elapse_periods)
-        try:
-            done = self.backend.elapse(n)
-        except Exception as exc:  # noqa: BLE001 - a backend bug must not stop the loop
-            self.core.enter_safe_state(SafeCause.BACKEND_ERROR, f"elapse() raised {exc!r}", time.time(), None)
-            done = 0
-        self.elapsed_periods += done
-        self.dropped_periods += missed - done
-        return done
+    def count_late_periods(self, missed: int, skipped: int) -> None:
+        """Count what the pacer reported of a tick (server/loop/pacing.Accounted) for the status
+        of a simulated bike: deadlines missed, of those the cycles skipped."""
+        if self.paced_by_simulation:  # (the status shows them at its next periodic publish)
+            self.caught_up_periods += missed - skipped
+            self.dropped_periods += skipped
 
     def update_and_write(self, sample: SensorSample | None, error: str | None, *, dt_s: float, gap_s: float | None,
                          supervisor_age_s: float | None, heartbeat_age_s: float | None) -> TickResult:
@@ -251,7 +244,7 @@ class LoopEngine:
             "gap_policy": dataclasses.asdict(core.gap_policy),
             "nonfinite_resets": core.nonfinite_resets,
             "saturated_ticks": core.saturated_ticks,
-            "sim_missed_periods": {"lived_through": self.elapsed_periods, "dropped": self.dropped_periods},
+            "sim_missed_periods": {"caught_up": self.caught_up_periods, "dropped": self.dropped_periods},
             "backend_counters": counters,
             "last_unusable_detail": self.last_unusable_detail,
             "loop_error": self.loop_error,

@@ -1,11 +1,14 @@
 """When the next tick starts: absolute clock deadlines, free-running, or the bike's sensor frame.
 
-ros2_control's read → update → write against absolute deadlines: a tick that ends after
-the next deadline *skips* the missed cycles (counted) instead of bursting to catch up (a
-simulated bike lives through them with the command held, `LoopEngine.elapse`: its time is
-the wall clock's, as a real bike's is). Each
-pacer reports, per tick, its lateness (how long after the moment it should have started)
-and the cycles it missed; `controller.timing.LoopTiming` records them.
+ros2_control's read → update → write against absolute deadlines. A tick that ends after the
+next deadline has missed it (counted). For real hardware the missed cycles are *skipped*: the
+next tick starts on the grid, not in a burst of commands on the same sensor data. A simulated
+bike's time is the loop's, so its pacer *catches up* instead: the ticks it owes run back to back
+(each one period of the bike, the controller stepping every period as it was designed to), at
+most `catch_up` periods behind the wall clock; only a longer stall is skipped (its periods are
+lost to the bike's time, counted). Each pacer reports, per tick, its lateness (how long after
+the moment it should have started), the deadlines it missed and the cycles it skipped;
+`controller.timing.LoopTiming` records them.
 
     ClockPacer   deadlines every period: sleep (or idle: the loop applies commands in the
                  wait, see server.loop.process) until `spin_s` before, then spin
@@ -17,22 +20,41 @@ and the cycles it missed; `controller.timing.LoopTiming` records them.
 
 from __future__ import annotations
 
+import math
 import time
-from typing import Callable
+from typing import Callable, NamedTuple
+
+
+class Accounted(NamedTuple):
+    """What a pacer reports of one tick."""
+
+    lateness_s: float
+    """How long after its deadline (or its frame's arrival) the tick started, s."""
+    missed: int
+    """Deadlines (cycles) that passed while the loop was behind, first counted at this tick."""
+    skipped: int
+    """Missed deadlines no tick will run for: those beyond `catch_up` periods behind (every one, for real hardware)."""
 
 
 class ClockPacer:
-    """Absolute deadlines every `period_s`, starting now; sleep, then spin the last `spin_s`."""
+    """Absolute deadlines every `period_s`, starting now; sleep, then spin the last `spin_s`.
 
-    def __init__(self, period_s: float, spin_s: float) -> None:
+    `catch_up`: how many periods the loop may run behind the grid (ticks started late, back to
+    back) before the rest are skipped; 0 (real hardware) skips every missed cycle at once.
+    """
+
+    def __init__(self, period_s: float, spin_s: float, catch_up: int = 0) -> None:
         self.period_s = period_s
         self.spin_s = spin_s
+        self.catch_up = max(int(catch_up), 0)
         self.next_deadline = time.perf_counter()
+        self._counted_until = -math.inf  # deadlines up to this moment are already counted as missed
 
     def wait(self, idle: Callable[[float], None] | None = None) -> None:
-        """Until the deadline. The time before the last `spin_s` goes to `idle(s)` (default
-        `time.sleep`) in as many calls as it takes: an idle that returns early (it had a command
-        to apply) is called again with what is left. Then spin."""
+        """Until the deadline (at once when it has passed: catching up). The time before the
+        last `spin_s` goes to `idle(s)` (default `time.sleep`) in as many calls as it takes: an
+        idle that returns early (it had a command to apply) is called again with what is left.
+        Then spin."""
         # Sleep most of the wait (yielding the core), then spin: waking from a sleep is late by
         # the kernel's timer slack and scheduling; the spin absorbs it.
         deadline = self.next_deadline
@@ -44,15 +66,23 @@ class ClockPacer:
         while time.perf_counter() < deadline:
             pass
 
-    def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> tuple[float, int]:
-        """(lateness of this tick's start, cycles skipped after it) for a tick [start, end], s."""
+    def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> Accounted:
+        """The accounting of a tick [start, end] (s): its lateness, the deadlines after its own
+        that had passed by `end` and were not counted before, and those skipped (beyond
+        `catch_up` periods behind). The next deadline is the first one not skipped."""
+        period = self.period_s
         lateness = start - self.next_deadline
-        self.next_deadline += self.period_s
-        missed = 0
-        if end > self.next_deadline:
-            missed = int((end - self.next_deadline) // self.period_s) + 1
-            self.next_deadline += missed * self.period_s
-        return lateness, missed
+        self.next_deadline += period
+
+        def passed(t: float) -> int:  # deadlines from next_deadline on that are ≤ t
+            return int((t - self.next_deadline) // period) + 1 if t >= self.next_deadline else 0
+
+        behind = passed(end)
+        missed = behind - passed(self._counted_until)
+        self._counted_until = max(self._counted_until, end)
+        skipped = max(behind - self.catch_up, 0)
+        self.next_deadline += skipped * period
+        return Accounted(lateness, missed, skipped)
 
 
 class FreeRun:
@@ -68,8 +98,8 @@ class FreeRun:
         if self._n % self._yield_every == 0:
             time.sleep(0)  # let the server's processes have the core now and then
 
-    def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> tuple[float, int]:
-        return 0.0, 0
+    def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> Accounted:
+        return Accounted(0.0, 0, 0)
 
 
 class FramePacer:
@@ -79,6 +109,8 @@ class FramePacer:
         """Nothing: the wait is in the backend's read() (`idle` unused)."""
         return None
 
-    def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> tuple[float, int]:
-        # start = when read() returned with the frame; the frame arrived sample_age_s before
-        return sample_age_s, max(cycles - 1, 0)
+    def account(self, start: float, end: float, sample_age_s: float, cycles: int) -> Accounted:
+        # start = when read() returned with the frame; the frame arrived sample_age_s before;
+        # the cycles it took in late are gone (the bike's time runs by itself)
+        late_cycles = max(cycles - 1, 0)
+        return Accounted(sample_age_s, late_cycles, late_cycles)

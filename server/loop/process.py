@@ -17,8 +17,10 @@ process inherits nothing from the server but that socket, and imports only what 
        the wait writes 0 N·m to the drive at once; taken at a tick's start, that tick writes it;
        either way it is acknowledged after the next tick's write (its row, the first in the safe
        state, exists then), with the moment 0 N·m was written.
-       A tick that overran its period: the pacer skips the missed deadlines, and a simulated
-       bike lives through those periods with the command held (`LoopEngine.elapse`).
+       A tick that overran its period: for real hardware the pacer skips the missed deadlines;
+       for a simulated bike it catches up, the ticks it owes run back to back (at most
+       `LoopEngine.catch_up_periods` behind), so the bike's time keeps the wall clock's and
+       the controller still steps once per period of it (server/loop/pacing.py).
     4. supervision: while the server is silent longer than `SupervisionPolicy.ramp_s` the
        assist ramps to zero; beyond `latch_s` the safe state latches (cause "supervisor"; the
        loop stays, latched, for the server to recover);
@@ -309,14 +311,14 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
     def make_pacer() -> Any:
         if frames:
             return FramePacer()
-        return FreeRun() if engine.free_run else ClockPacer(period, spec.spin_s)
+        return FreeRun() if engine.free_run else ClockPacer(period, spec.spin_s, engine.catch_up_periods)
 
     pacer = make_pacer()
     free = engine.free_run
     if free:
         set_realtime(None)  # started free-running: never spin a core at RT priority
     prev_start: float | None = None
-    held = 1
+    skipped = 0
     stopping_since: float | None = None
     while True:
         if engine.free_run != free:  # switched by a command or by the free-run window's end
@@ -344,18 +346,18 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
         woken = perf() if frames else start
         gap = (woken - prev_start) if (prev_start is not None and not free) else None
         cycles = getattr(backend, "cycles_last_read", 1) if frames else 1
-        # the time since the previous sample: a frame-paced bike says how many cycles; a clock-paced
-        # one (a simulated bike too: it lived through the periods the previous tick missed) held periods
-        dt = period * (max(cycles, 1) if frames else held)
+        # the time the previous command was held: a frame-paced bike says how many cycles; clock-paced
+        # real hardware held it over the skipped cycles too; a simulated bike advanced one period
+        dt = period * (max(cycles, 1) if frames else 1 + (0 if engine.paced_by_simulation else skipped))
         engine.update_and_write(sample, error, dt_s=dt, gap_s=gap, supervisor_age_s=now - sup.last_message,
                                 heartbeat_age_s=sup.heartbeat_age_s(now))
         end = perf()
         sup.acknowledge_written()
         age = sample.age_s if sample is not None and math.isfinite(sample.age_s) else 0.0
-        lateness, missed = pacer.account(woken, end, age, cycles)
+        lateness, missed, skipped = pacer.account(woken, end, age, cycles)
         timing.record(woken, (woken - prev_start) if prev_start is not None else None, lateness, end - woken, missed,
                       latency_s=age + (end - woken))
-        held = 1 + (engine.elapse(missed) if engine.paced_by_simulation else missed)
+        engine.count_late_periods(missed, skipped)
         prev_start = woken
         engine.publish_status_if_due()
 

@@ -16,6 +16,7 @@ from typing import Any
 
 from controller.sample import Health, SensorSample
 from hwio.base import BackendCounters, BikeIO
+from hwio.sim import SimBike
 
 
 @dataclass(frozen=True)
@@ -139,3 +140,22 @@ class NoKnobsBike(FakeBike):
 
 
 NO_KNOBS = "tests.server.fake_backends:NoKnobsBike"
+
+
+class SlowSimBike(SimBike):
+    """The real SimBike whose read() costs `read_cost_s` more (busy-waited): every tick overruns
+    its period when that is above it, as on a machine too loaded for the loop. Same numbers."""
+
+    def __init__(self, read_cost_s: float = 0.0, **knobs: Any) -> None:
+        super().__init__(**knobs)
+        self.read_cost_s = read_cost_s
+
+    def read(self) -> SensorSample:
+        until = time.perf_counter() + self.read_cost_s
+        while time.perf_counter() < until:
+            pass
+        return super().read()
+
+
+SLOW_SIM = "tests.server.fake_backends:SlowSimBike"
+"""The backend name of SlowSimBike for the loop process."""

@@ -91,46 +91,30 @@ def test_limits_are_relative_to_the_state_at_the_start(engine: LoopEngine) -> No
     assert engine.core.safety.latched is False
 
 
-def test_a_simulated_bike_lives_through_the_periods_a_tick_missed(engine: LoopEngine) -> None:
-    # the bike's time keeps the wall clock's: 3 missed periods advance it by 3 periods more than the ticks
-    _tick(engine, 5)
-    t_before = engine.read()[0].t_s
-    assert engine.elapse(3) == 3
-    t_after = engine.read()[0].t_s
-    assert t_after - t_before == pytest.approx(4 * PERIOD_S)
-    assert (engine.elapsed_periods, engine.dropped_periods) == (3, 0)
-
-
-def test_a_missed_period_holds_the_command_as_the_drive_does() -> None:
-    # two bikes from the same state and command: elapse(n) on one equals n plain reads on the other
-    bikes = [SimBike(mass_kg=10.0, handlebar_held=False, rider_profile="hold") for _ in range(2)]
-    for bike in bikes:
-        for _ in range(20):
-            bike.read()
-            bike.write(0.7)
-    assert bikes[0].elapse(7) == 7
-    for _ in range(7):
-        bikes[1].read()
-    a, b = bikes[0].read(), bikes[1].read()
-    assert (a.t_s, a.theta_h_rad, a.theta_m_rad, a.rider_torque_nm) == (b.t_s, b.theta_h_rad, b.theta_m_rad, b.rider_torque_nm)
-    assert bikes[0].truth.motor_torque_nm == 0.7
-
-
-def test_a_long_stall_is_caught_up_only_to_its_bound_and_the_rest_counted(engine: LoopEngine) -> None:
-    MAX_ELAPSE_PERIODS = engine.max_elapse_periods
-    assert MAX_ELAPSE_PERIODS == 4  # the gap policy's hold, 4 ms, at 1 kHz
-    _tick(engine, 2)
-    t_before = engine.read()[0].t_s
-    assert engine.elapse(MAX_ELAPSE_PERIODS + 40) == MAX_ELAPSE_PERIODS
-    assert engine.read()[0].t_s - t_before == pytest.approx((MAX_ELAPSE_PERIODS + 1) * PERIOD_S)
-    assert (engine.elapsed_periods, engine.dropped_periods) == (MAX_ELAPSE_PERIODS, 40)
+def test_a_simulated_bike_catches_up_to_the_gap_policys_hold_and_counts_the_rest(engine: LoopEngine) -> None:
+    assert engine.catch_up_periods == 4  # the gap policy's hold, 4 ms, at 1 kHz
+    engine.count_late_periods(3, 0)  # a tick 3 periods over: caught up
+    engine.count_late_periods(0, 0)
+    engine.count_late_periods(46, 42)  # a 46 ms stall: 4 caught up, 42 lost to the bike's time
     engine.publish_status()
-    assert engine.shm.snapshot.read()["sim_missed_periods"] == {"lived_through": MAX_ELAPSE_PERIODS, "dropped": 40}
+    assert engine.shm.snapshot.read()["sim_missed_periods"] == {"caught_up": 7, "dropped": 42}
 
 
-def test_nothing_is_lived_through_when_free_running_or_on_time(engine: LoopEngine) -> None:
-    _tick(engine, 2)
-    assert engine.elapse(0) == 0
-    engine.set_free_run(True)
-    assert engine.elapse(5) == 0  # free-running, simulated time is the loop's own
-    assert (engine.elapsed_periods, engine.dropped_periods) == (0, 0)
+class _HardwareLike(SimBike):
+    """A SimBike standing in for hardware whose time runs by itself (its missed cycles are gone)."""
+
+    @property
+    def paced_by_simulation(self) -> bool:
+        return False
+
+
+def test_real_hardware_is_never_caught_up() -> None:
+    shm = LoopShm.create(ShmLayout(telemetry_rows=64), PERIOD_S)
+    eng = LoopEngine(_HardwareLike(mass_kg=10.0), LoopCore(AssistConfig(mode=AssistMode.OFF), LimiterConfig()), shm, 1.0 / PERIOD_S)
+    try:
+        assert eng.catch_up_periods == 0
+        eng.count_late_periods(5, 5)
+        assert (eng.caught_up_periods, eng.dropped_periods) == (0, 0)  # not a simulated bike's figures
+    finally:
+        eng.close()
+        shm.close()

@@ -20,12 +20,13 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
-from controller.assist import AssistConfig
+from controller.assist import AssistConfig, AssistMode
 from controller.limiter import LimiterConfig
 from server.errors import Invalid, LoopUnavailable, Unstable
+from server.loop.changes import build_config
 from server.loop.client import LoopClient, LoopOptions
 from tests.server.conftest import start_server, test_settings
-from tests.server.fake_backends import FAKE
+from tests.server.fake_backends import FAKE, SLOW_SIM
 from tests.server.processes import ServerProcess, alive, wait_for
 
 PERIOD_S = 1e-3
@@ -73,31 +74,66 @@ def test_an_estop_is_answered_after_the_tick_that_applied_it(loop: LoopClient) -
         assert loop.reset()["safe_state"] is False
 
 
-def test_free_run_and_paced_give_identical_numbers_until_a_period_is_missed() -> None:
-    """Paced, the simulated bike lives through the periods a late tick missed (its time is the
-    wall clock's): its samples are the free run's until the first missed period, and every step
-    of its time after is a whole number of periods, the extra ones those the status counts."""
+def test_free_run_and_paced_give_identical_numbers() -> None:
+    """Paced, a tick that overran is caught up (the simulated bike's time keeps the wall
+    clock's, one period per tick), a stall beyond the bound is skipped: the rows are the free
+    run's, bit for bit, however late the ticks were, and each step of the bike's time is one
+    period. The paced run is stopped for 30 ms (SIGSTOP) halfway: 4 periods caught up, the rest
+    of the stall dropped."""
     n = 600
-    data, lived = {}, {}
+    data, late = {}, {}
     for free in (True, False):
         client = _client(free_run=free)
         try:
-            _ticks(client, n)
+            _ticks(client, n // 2)
+            if not free:
+                assert client.pid is not None
+                os.kill(client.pid, signal.SIGSTOP)
+                time.sleep(0.03)
+                os.kill(client.pid, signal.SIGCONT)
+            _ticks(client, n // 2)
             w = client.telemetry.last(client.telemetry.count)
             wait_for(lambda: client.status_snapshot()["ticks"] >= w.first_index + len(w), 5.0, "status of those ticks")
-            lived[free] = client.status_snapshot()["sim_missed_periods"]
+            late[free] = client.status_snapshot()["sim_missed_periods"]
         finally:
             client.stop()
         assert w is not None and w.first_index == 0
         data[free] = np.column_stack([w.data[k][:n] for k in ("t_s", "theta_h_rad", "assist_cmd_nm", "assist_torque_nm")])
-    assert lived[True] == {"lived_through": 0, "dropped": 0}
-    steps = np.diff(data[False][:, 0]) / PERIOD_S
-    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
-    assert np.all(np.round(steps) >= 1)
-    extra = int(np.round(steps).sum()) - (n - 1)
-    assert extra <= lived[False]["lived_through"]  # the status counts those after the rows compared, too
-    first_jump = int(np.argmax(np.round(steps) > 1)) + 1 if extra else n
-    np.testing.assert_array_equal(data[True][:first_jump], data[False][:first_jump])
+    assert late[True] == {"caught_up": 0, "dropped": 0}  # free-running: nothing is late
+    assert late[False]["caught_up"] >= 4 and late[False]["dropped"] >= 20, late[False]
+    np.testing.assert_allclose(np.diff(data[False][:, 0]), PERIOD_S, rtol=1e-9)
+    np.testing.assert_array_equal(data[True], data[False])
+
+
+def test_a_loop_that_overruns_every_period_steps_the_controller_once_per_period_of_the_bike() -> None:
+    """Every read costs 1.3 ms (a machine too loaded for the loop): each tick overruns, the loop
+    stays up to 4 periods behind, catching up, and drops the rest. The controller still sees a
+    bike that advanced one period per tick, and the assisting configuration the API tests force
+    (the DOB at 8 Hz, a 0.2 kg·m² felt bar; the envelope guard refuses it, so it starts latched
+    and is reset) runs 3 s of the bike without entering the safe state. (When the bike lived
+    through missed periods with the command held, the DOB stepped once for two periods of it,
+    and this latched the oscillation monitor within ≈ 2.5 s.)"""
+    base, limits = AssistConfig(mode=AssistMode.DOB), LimiterConfig()
+    config, limits = build_config(base, limits, {"omega_c_hz": 8.0, "spring": "B", "proportional_gain": 1.0,
+                                                 "torque_limit_nm": 5.0, "torque_slew_nm_per_s": 200.0,
+                                                 "target_inertia_kgm2": 0.2, "target_damping_nms_per_rad": 0.05})
+    client = _client(SLOW_SIM, {"mass_kg": 10.0, "read_cost_s": 0.0013}, config=config, limits=limits)
+    try:
+        assert client.reset()["safe_state"] is False
+        start = client.telemetry.count
+        _ticks(client, 3000, timeout_s=60.0)
+        w = client.telemetry.since(start)
+        wait_for(lambda: client.status_snapshot()["ticks"] >= w.first_index + len(w), 5.0, "status of those ticks")
+        status = client.status_snapshot()
+    finally:
+        client.stop()
+    assert w is not None and len(w) >= 3000
+    assert status["safety"]["safe_state"] is False and status["safety"]["entries"] == {"startup": 1}, status["safety"]
+    assert not w.data["safe_state"].any()
+    late = status["sim_missed_periods"]
+    assert late["caught_up"] > 0 and late["dropped"] > 300, late  # it really was behind
+    np.testing.assert_allclose(np.diff(w.data["t_s"]), PERIOD_S, rtol=1e-9)
+    assert np.abs(w.data["assist_torque_nm"]).max() > 0.05  # it assisted
 
 
 def test_commands_are_acknowledged_and_notified(loop: LoopClient) -> None:
