@@ -38,7 +38,7 @@ from contextlib import contextmanager
 from concurrent.futures import Future
 from multiprocessing.connection import Connection
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 from controller.assist import AssistConfig, AssistController
 from controller.identification_protocols import Limits
@@ -84,10 +84,30 @@ PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(_
 """The source tree the loop process imports from (the server's own)."""
 
 
-def _pythonpath() -> str:
-    """PYTHONPATH for the loop process: the project first, then whatever the server had."""
+def _child_env() -> dict[str, str]:
+    """The environment of the client's children (loop and e-stop port processes), which start in
+    PROJECT_ROOT: the server's, with the project first on PYTHONPATH."""
     extra = os.environ.get("PYTHONPATH")
-    return PROJECT_ROOT + (os.pathsep + extra if extra else "")
+    return {**os.environ, "PYTHONPATH": PROJECT_ROOT + (os.pathsep + extra if extra else "")}
+
+
+class EstopPortCommands(Protocol):
+    """What the client needs of the e-stop port (server/api/estop_port.py `EstopPort`, which
+    the API layer binds): a pure command builder for its process; the client owns the children."""
+
+    @property
+    def url(self) -> str: ...
+
+    @property
+    def port(self) -> int: ...
+
+    def command(self, wire_fd: int) -> tuple[list[str], list[int], bytes]:
+        """(argv, descriptors to pass, standard input) of a port process on the wire end `wire_fd`."""
+        ...
+
+    def refuse_waiting(self) -> int:
+        """Answer 503 to connections queued while no port process ran; how many."""
+        ...
 
 Callback = Callable[[str, dict[str, Any]], None]
 
@@ -165,7 +185,7 @@ class LoopClient:
 
     def __init__(self, options: LoopOptions, config: AssistConfig, limits: LimiterConfig,
                  backend_name: str | None = None, stability: StabilityGuard | None = None,
-                 estop_port: Any | None = None) -> None:
+                 estop_port: EstopPortCommands | None = None) -> None:
         self.options = options
         self.backend_name = backend_name or options.backend
         self.period_s = 1.0 / options.sample_hz
@@ -251,7 +271,7 @@ class LoopClient:
             process = subprocess.Popen(
                 [sys.executable, "-m", "server.loop", "--fd", str(theirs.fileno())],
                 pass_fds=[theirs.fileno()] + ([wire_loop.fileno()] if wire_loop is not None else []),
-                cwd=PROJECT_ROOT, env={**os.environ, "PYTHONPATH": _pythonpath()},
+                cwd=PROJECT_ROOT, env=_child_env(),
             )
         finally:
             theirs.close()
@@ -272,8 +292,7 @@ class LoopClient:
             self.events.add("estop_port_refused", "process", f"{refused} e-stop request(s) made while no loop process ran "
                             "were answered 503 (not applied: they would come after what happened since)")
         argv, fds, stdin = self._estop_port.command(wire_port.fileno())
-        process = subprocess.Popen(argv, pass_fds=fds, stdin=subprocess.PIPE, cwd=PROJECT_ROOT,
-                                   env={**os.environ, "PYTHONPATH": _pythonpath()})
+        process = subprocess.Popen(argv, pass_fds=fds, stdin=subprocess.PIPE, cwd=PROJECT_ROOT, env=_child_env())
         assert process.stdin is not None
         process.stdin.write(stdin)
         process.stdin.close()
