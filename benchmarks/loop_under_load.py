@@ -68,6 +68,7 @@ from benchmarks.common import REPO, Bar, cpu_times, finish, now_utc, parser, ste
 from benchmarks import http_floor  # noqa: E402
 from benchmarks.pacing_probe import PERIOD_S, summarise  # noqa: E402
 from controller.loop import SensorGapPolicy  # noqa: E402
+from server.loop.pacing import catch_up_periods  # noqa: E402
 from benchmarks.serve_load import LoadSpec, ServerProcess, become_subreaper, live_mark, offered_load, sim_over_wall  # noqa: E402
 
 VARIANTS = ("default", "no_rt", "loop_cpu", "no_lock_memory", "loop_gc_off", "loop_gc_on")
@@ -90,8 +91,8 @@ def variant_args(name: str, loop_cpu: int) -> list[str]:
 
 def run_probe(seconds: float, fifo: int | None, raw: Path) -> dict[str, Any]:
     """benchmarks/pacing_probe.py in a fresh process; its figures (s), its raw lateness saved at `raw`."""
-    # paced as the loop paces the simulated bike it is compared with: catching up to the gap policy's hold
-    catch_up = round(SensorGapPolicy().hold_s / PERIOD_S)
+    # paced as the loop paces the simulated bike it is compared with (the served default gap policy)
+    catch_up = catch_up_periods(SensorGapPolicy().hold_s, PERIOD_S)
     cmd = [sys.executable, "-m", "benchmarks.pacing_probe", "--seconds", str(seconds), "--catch-up", str(catch_up), "--raw", str(raw)]
     if fifo is not None:
         cmd += ["--fifo", str(fifo)]

@@ -26,6 +26,7 @@ from server.loop import messages as m
 from server.loop import shm as shm_words
 from server.loop.gcstats import GcPauses
 from server.loop.shm import LoopShm
+from server.loop.pacing import catch_up_periods
 from server.loop.changes import config_dict
 from server.plain import plain
 
@@ -66,11 +67,11 @@ class LoopEngine:
         self._events_seen = core.events.total
         self._ticks = 0
         self._last_t_s = math.nan
-        self.catch_up_periods = max(1, round(core.gap_policy.hold_s / self.period_s)) if self.paced_by_simulation else 0
+        self.catch_up_periods = catch_up_periods(core.gap_policy.hold_s, self.period_s) if self.paced_by_simulation else 0
         """How many periods a simulated bike's loop may run behind the wall clock, catching up
-        tick by tick (server/loop/pacing.py): as long as a real bike's controller holds its
-        command over a sensor gap (SensorGapPolicy.hold_s, 4 ms). A longer stall (the machine's
-        worst, a stopped process) is not caught up: the bike's time falls behind by it. 0 for
+        tick by tick (server/loop/pacing.py `catch_up_periods`: as long as a real bike's
+        controller holds its command over a sensor gap, SensorGapPolicy.hold_s, 4 ms). A longer
+        stall (the machine's worst, a stopped process) is not caught up: the bike's time falls behind by it. 0 for
         real hardware, whose missed cycles are skipped. (Living through missed periods with the
         command held instead, the DOB stepped once for several periods of the bike: under a
         steady overrun the forced test configuration latched the oscillation monitor within 3 s.)"""

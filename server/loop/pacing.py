@@ -48,7 +48,7 @@ class ClockPacer:
         self.spin_s = spin_s
         self.catch_up = max(int(catch_up), 0)
         self.next_deadline = time.perf_counter()
-        self._counted_until = -math.inf  # deadlines up to this moment are already counted as missed
+        self._counted_until = -math.inf  # the previous tick's end: deadlines up to it are counted as missed
 
     def wait(self, idle: Callable[[float], None] | None = None) -> None:
         """Until the deadline (at once when it has passed: catching up). The time before the
@@ -70,19 +70,27 @@ class ClockPacer:
         """The accounting of a tick [start, end] (s): its lateness, the deadlines after its own
         that had passed by `end` and were not counted before, and those skipped (beyond
         `catch_up` periods behind). The next deadline is the first one not skipped."""
-        period = self.period_s
         lateness = start - self.next_deadline
-        self.next_deadline += period
-
-        def passed(t: float) -> int:  # deadlines from next_deadline on that are ≤ t
-            return int((t - self.next_deadline) // period) + 1 if t >= self.next_deadline else 0
-
-        behind = passed(end)
-        missed = behind - passed(self._counted_until)
-        self._counted_until = max(self._counted_until, end)
+        self.next_deadline += self.period_s
+        behind = self._passed(end)
+        missed = behind - self._passed(self._counted_until)
+        self._counted_until = end  # ticks run one after the other: ends only grow
         skipped = max(behind - self.catch_up, 0)
-        self.next_deadline += skipped * period
+        self.next_deadline += skipped * self.period_s
         return Accounted(lateness, missed, skipped)
+
+    def _passed(self, t: float) -> int:
+        """How many deadlines from the next one on are ≤ t (s)."""
+        if t < self.next_deadline:
+            return 0
+        return int((t - self.next_deadline) // self.period_s) + 1
+
+
+def catch_up_periods(hold_s: float, period_s: float) -> int:
+    """How many periods the loop of a simulated bike may run behind, catching up: as long as a
+    real bike's controller holds its command over a sensor gap (`SensorGapPolicy.hold_s`), at
+    least one."""
+    return max(1, round(hold_s / period_s))
 
 
 class FreeRun:
