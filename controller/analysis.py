@@ -290,7 +290,7 @@ class Margins:
 def loop_gain(config: AssistConfig, f_hz: NDArray[np.float64], discrete: bool, actual_plant: PlantParams | None = None) -> NDArray[np.complex128]:
     """L(jω) (negative-feedback convention) with the loop broken at the applied T_M."""
     plant = actual_plant or config.plant
-    if config.mode in (AssistMode.OFF, AssistMode.PROPORTIONAL):
+    if config.standstill_law in (AssistMode.OFF, AssistMode.PROPORTIONAL):
         return np.zeros(len(f_hz), dtype=complex)
     Ap, Bp, Cp, _ = plant_state_space(plant)
     if discrete:

@@ -11,6 +11,11 @@ cascade of scaled sections. Laws (`AssistMode`):
     proportional             T_M = K_p·T_H          (torque sensor; the paper's Section III)
     proportional_estimated   T_M = K_p·T̂_H
     dob                      T_M = (1 − Q)⁻¹·(T̂_H − Q·Z_T·θ_H) − B_inj·ω̂_H + T_fc(ω̂_H)
+    bicycle                  T_M = (1 − s)·T_standstill + s·T_bike   (`controller.bicycle_assist`)
+
+The bicycle law is for the rolling bike without a torque sensor: T_bike is computed on the
+bicycle model from the encoders, the IMU and the wheel speed, and s ∈ [0, 1] hands over by speed
+to `standstill_mode` (one of the laws above, run by the blocks below).
 
 The DOB is eq (7) (MODEL_NOTES 3) with the felt-handlebar target Z_T = J_T·s² + C_T·s in
 place of G_R⁻¹ (J_T, C_T are configuration; the paper's target is Table I's J_R, C_R), run in
@@ -43,6 +48,15 @@ from enum import Enum
 
 import numpy as np
 
+from controller.bicycle_assist import (
+    LOAD_MAX_KG,
+    BicycleLaw,
+    bicycle_commit,
+    bicycle_tables,
+    blend_bicycle,
+    new_state as new_bicycle_state,
+    pack_parameters as pack_bicycle_parameters,
+)
 from controller.models import motor_section
 from controller.params import TABLE_I_LOADED, TABLE_I_MOTOR, PlantParams, SpringType, SPRING_STIFFNESS_NM_PER_RAD, default_params
 from controller.qfilter import QFilter, QVariant
@@ -65,6 +79,7 @@ class AssistMode(str, Enum):
     PROPORTIONAL = "proportional"
     PROPORTIONAL_ESTIMATED = "proportional_estimated"
     DOB = "dob"
+    BICYCLE = "bicycle"
 
 
 SAMPLE_HZ_MIN = 100.0
@@ -79,6 +94,12 @@ INJECTED_DAMPING_RANGE_NMS_PER_RAD = (0.0, 5.0)
 VELOCITY_FILTER_RANGE_HZ = (1.0, 200.0)
 FRICTION_COMPENSATION_RANGE_NM = (0.0, 1.0)
 FRICTION_VELOCITY_RANGE_RAD_S = (0.01, 10.0)
+BICYCLE_GAIN_RANGE = (0.0, 3.0)
+LOAD_SHARE_RANGE = (0.0, 1.0)
+SEAT_LOAD_RANGE_KG = (0.0, LOAD_MAX_KG)
+HANDOVER_SPEED_RANGE_M_S = (0.5, 8.0)
+HANDOVER_HYSTERESIS_RANGE_M_S = (0.1, 2.0)
+HANDOVER_TIME_RANGE_S = (0.1, 10.0)
 VELOCITY_FILTER_DAMPING = math.sqrt(2.0)
 """a = 2ζ of the velocity estimate's low-pass (Butterworth: flat, no overshoot of ω̂_H)."""
 
@@ -129,6 +150,15 @@ class AssistConfig:
         friction_compensation_nm: f_c, amplitude of the friction compensation, N·m (0 = off).
         friction_velocity_rad_s: ω_s, the handlebar speed at which the compensation reaches
             half of f_c, rad/s.
+        standstill_mode: with mode "bicycle", the law below the hand-over speed (not "bicycle").
+        bicycle_gain: K_b of the bicycle law, N·m of assist per N·m of estimated rider torque.
+        load_share: c_L of the bicycle law, the share of the load's steering torques returned (0 … 1).
+        seat_load_kg: the load on the front seat, kg: the bicycle law's model when it does not
+            estimate the load.
+        estimate_load: the bicycle law estimates the seat's load online (from 0 kg after each start).
+        handover_speed_m_s: v_on, m/s: above it the bicycle law takes over.
+        handover_hysteresis_m_s: v_on − v_off, m/s: below v_off the standstill law takes over.
+        handover_time_s: how long the blend takes from one law to the other, s.
     """
 
     plant: PlantParams = field(default_factory=default_params)
@@ -145,9 +175,30 @@ class AssistConfig:
     velocity_filter_hz: float = 20.0
     friction_compensation_nm: float = 0.0
     friction_velocity_rad_s: float = 0.5
+    standstill_mode: AssistMode = AssistMode.DOB
+    bicycle_gain: float = BicycleLaw.gain
+    load_share: float = BicycleLaw.load_share
+    seat_load_kg: float = BicycleLaw.seat_load_kg
+    estimate_load: bool = BicycleLaw.estimate_load
+    handover_speed_m_s: float = BicycleLaw.handover_speed_m_s
+    handover_hysteresis_m_s: float = BicycleLaw.handover_hysteresis_m_s
+    handover_time_s: float = BicycleLaw.handover_time_s
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", AssistMode(self.mode))
+        object.__setattr__(self, "standstill_mode", AssistMode(self.standstill_mode))
+        if self.standstill_mode is AssistMode.BICYCLE:
+            raise ValueError("standstill_mode must be a standstill law (off, proportional, proportional_estimated, dob), not 'bicycle'")
+        _require_within("bicycle_gain", self.bicycle_gain, BICYCLE_GAIN_RANGE, "")
+        _require_within("load_share", self.load_share, LOAD_SHARE_RANGE, "")
+        _require_within("seat_load_kg", self.seat_load_kg, SEAT_LOAD_RANGE_KG, "kg")
+        if not isinstance(self.estimate_load, bool):
+            raise ValueError(f"estimate_load must be true or false, got {self.estimate_load!r}")
+        _require_within("handover_speed_m_s", self.handover_speed_m_s, HANDOVER_SPEED_RANGE_M_S, "m/s")
+        _require_within("handover_hysteresis_m_s", self.handover_hysteresis_m_s, HANDOVER_HYSTERESIS_RANGE_M_S, "m/s")
+        if self.handover_hysteresis_m_s >= self.handover_speed_m_s:
+            raise ValueError("handover_hysteresis_m_s must be below handover_speed_m_s (v_off = v_on − hysteresis > 0)")
+        _require_within("handover_time_s", self.handover_time_s, HANDOVER_TIME_RANGE_S, "s")
         object.__setattr__(self, "q_variant", QVariant(self.q_variant))
         if not (math.isfinite(self.sample_hz) and SAMPLE_HZ_MIN <= self.sample_hz <= SAMPLE_HZ_MAX):
             raise ValueError(f"sample_hz must be within {SAMPLE_HZ_MIN}…{SAMPLE_HZ_MAX}, got {self.sample_hz!r}")
@@ -173,6 +224,17 @@ class AssistConfig:
     @property
     def dt_s(self) -> float:
         return 1.0 / self.sample_hz
+
+    @property
+    def standstill_law(self) -> AssistMode:
+        """The law the blocks run: `standstill_mode` under the bicycle law, else the mode itself."""
+        return self.standstill_mode if self.mode is AssistMode.BICYCLE else self.mode
+
+    @property
+    def bicycle_law(self) -> BicycleLaw:
+        """The bicycle law's settings (used when mode is "bicycle")."""
+        return BicycleLaw(self.bicycle_gain, self.load_share, self.seat_load_kg, self.estimate_load,
+                          self.handover_speed_m_s, self.handover_hysteresis_m_s, self.handover_time_s)
 
     @property
     def q(self) -> QFilter:
@@ -250,6 +312,24 @@ class PreparedConfig:
 
     config: AssistConfig
     coefficients: dict[str, list[SectionCoefficients]]
+    bicycle_tables: tuple[np.ndarray, np.ndarray] | None = None
+    """The bicycle law's observer table and model coefficients (`bicycle_assist.bicycle_tables`), if its mode."""
+
+
+def _bicycle_tables(config: AssistConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The bicycle law's tables for the drive and rate of `config` (scipy, cached)."""
+    motor = config.plant.motor
+    return bicycle_tables(config.plant.spring_stiffness_nm_per_rad, motor.inertia_kgm2, motor.viscous_nms_per_rad,
+                          config.dt_s)
+
+
+@dataclass(frozen=True)
+class BicycleArrays:
+    """What the bicycle law's kernels step: the observer table, the parameters and the state."""
+
+    table: np.ndarray
+    parameters: np.ndarray
+    state: np.ndarray
 
 
 # Block names, the input each takes, and its sign in T̂_H.
@@ -297,8 +377,9 @@ ESTIMATE_WEIGHTS: dict[str, float] = {"q_ph_theta": 1.0, "q_motor_theta": -1.0, 
 
 def law_weights(config: AssistConfig) -> tuple[dict[str, float], float, float]:
     """The linear part of the law, T_M = Σ w_b·block_b + w_est·T̂_H + w_sensor·T_H_sensor:
-    (w_b, w_est, w_sensor). The DOB's friction compensation is not in it (see module docstring)."""
-    mode, gain = config.mode, config.proportional_gain
+    (w_b, w_est, w_sensor). The DOB's friction compensation is not in it (see module docstring).
+    Under the bicycle law these are its standstill law's (the bicycle part is `bicycle_compute`)."""
+    mode, gain = config.standstill_law, config.proportional_gain
     if mode is AssistMode.OFF:
         return {}, 0.0, 0.0
     if mode is AssistMode.PROPORTIONAL:
@@ -414,6 +495,11 @@ class AssistController:
         self._slot = {n: i for i, n in enumerate(names)}
         self._arrays = ControllerArrays(coef, state, bounds, 4, np.zeros(PLAN_SIZE), np.zeros(len(names)))
         self._plan_law(config)
+        self._bicycle: BicycleArrays | None = None
+        self._bicycle_state = new_bicycle_state()
+        self._bicycle_source: np.ndarray | None = None
+        self._bicycle_table = np.zeros(0)
+        self._plan_bicycle(config, None)
         self._pending = False
 
     @property
@@ -429,6 +515,33 @@ class AssistController:
         """The arrays the kernels step (for a compiled loop: `hwio.batch`)."""
         return self._arrays
 
+    @property
+    def bicycle_arrays(self) -> BicycleArrays | None:
+        """The bicycle law's arrays when the mode is "bicycle", else None (its kernels are then not stepped)."""
+        return self._bicycle
+
+    @property
+    def bicycle_state(self) -> dict[str, float]:
+        """What the bicycle law knows now: blend s (0 standstill law … 1 bicycle law), load estimate kg, speed m/s."""
+        from controller import bicycle_assist as ba
+
+        st = self._bicycle_state
+        return {"blend": float(st[ba.BS_BLEND]), "load_kg": float(st[ba.BS_LOAD]), "speed_m_s": float(st[ba.BS_SPEED]),
+                "observing": bool(st[ba.BS_VALID])}
+
+    def _plan_bicycle(self, config: AssistConfig, tables: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Point the bicycle law at `config`'s tables and settings; its state (observer, load, blend) carries on."""
+        if config.mode is not AssistMode.BICYCLE:
+            self._bicycle = None
+            self._bicycle_state[:] = new_bicycle_state()  # a later switch starts at blend 0, observer restarted
+            return
+        source, coefficients = tables if tables is not None else _bicycle_tables(config)
+        if self._bicycle is None or self._bicycle_source is not source:
+            self._bicycle_table = source.copy()  # the cached table is read-only; the kernels' signature wants a writable one
+            self._bicycle_source = source
+        self._bicycle = BicycleArrays(self._bicycle_table, pack_bicycle_parameters(config.bicycle_law, config.dt_s, coefficients),
+                                      self._bicycle_state)
+
     def _plan_law(self, config: AssistConfig) -> None:
         """Write the law's terms for `config` into the plan, so a tick looks up nothing by name."""
         weights, w_est, w_sensor = law_weights(config)
@@ -441,12 +554,14 @@ class AssistController:
             for j, (name, weight) in enumerate(terms.items()):
                 plan[base + 1 + 2 * j], plan[base + 2 + 2 * j] = self._slot[name], weight
         plan[PLAN_W_EST], plan[PLAN_W_SENSOR] = w_est, w_sensor
-        plan[PLAN_FRICTION_NM] = config.friction_compensation_nm if config.mode is AssistMode.DOB else 0.0
+        plan[PLAN_FRICTION_NM] = config.friction_compensation_nm if config.standstill_law is AssistMode.DOB else 0.0
         plan[PLAN_FRICTION_VELOCITY] = config.friction_velocity_rad_s
         plan[PLAN_VELOCITY_SLOT] = self._slot[VELOCITY_BLOCK]
 
-    def compute(self, theta_h_rad: float, rider_torque_sensor_nm: float = 0.0) -> AssistOutput:
-        """One tick: T̂_H and the law's T_M from θ_H(k) (rad) and the torque sensor (N·m).
+    def compute(self, theta_h_rad: float, rider_torque_sensor_nm: float = 0.0, theta_m_rad: float = math.nan,
+                roll_rad: float = math.nan, roll_rate_rad_s: float = math.nan, speed_m_s: float = math.nan) -> AssistOutput:
+        """One tick: T̂_H and the law's T_M from θ_H(k) (rad) and the torque sensor (N·m); the bicycle
+        law also reads θ_M (rad), roll (rad), roll rate (rad/s) and speed (m/s), NaN where absent.
 
         Advances the angle-fed blocks; `commit` must follow with the torque applied.
         """
@@ -455,6 +570,10 @@ class AssistController:
         a = self._arrays
         command, estimate = controller_compute(a.coef, a.state, a.bounds, a.n_theta, a.plan, a.outputs,
                                                theta_h_rad, rider_torque_sensor_nm)
+        b = self._bicycle
+        if b is not None:
+            command, estimate = blend_bicycle(b.table, b.parameters, b.state, command, estimate, theta_h_rad,
+                                              theta_m_rad, roll_rad, roll_rate_rad_s, speed_m_s)
         self._pending = True
         return AssistOutput(motor_torque_cmd_nm=command, rider_torque_est_nm=estimate)
 
@@ -462,6 +581,9 @@ class AssistController:
         """Finish the tick with the torque the drive was actually given (after the limiter), N·m."""
         a = self._arrays
         controller_commit(a.coef, a.state, a.bounds, a.n_theta, motor_torque_applied_nm)
+        b = self._bicycle
+        if b is not None:
+            bicycle_commit(b.table, b.parameters, b.state, motor_torque_applied_nm)
         self._pending = False
 
     def prepare(self, config: AssistConfig) -> "PreparedConfig":
@@ -470,7 +592,8 @@ class AssistController:
         if (config.sample_hz, config.discretization) != (self._config.sample_hz, self._config.discretization):
             raise ValueError("sample_hz and discretization cannot change while running")
         specs = block_specs(config)
-        return PreparedConfig(config, {name: block.prepare(specs[name]) for name, block in self._blocks.items()})
+        tables = _bicycle_tables(config) if config.mode is AssistMode.BICYCLE else None
+        return PreparedConfig(config, {name: block.prepare(specs[name]) for name, block in self._blocks.items()}, tables)
 
     def reconfigure(self, config: "AssistConfig | PreparedConfig") -> None:
         """Apply a new configuration at a tick boundary, bumplessly.
@@ -494,6 +617,7 @@ class AssistController:
                 block.retune(prepared.coefficients[name])
         self._config = new_config
         self._plan_law(new_config)
+        self._plan_bicycle(new_config, prepared.bicycle_tables if prepared is not None else None)
 
     def settle(self, theta_h_rad: float, motor_torque_nm: float = 0.0) -> None:
         """Put every block at rest for a handlebar held at θ_H (rad) under a constant T_M (N·m).
@@ -505,11 +629,13 @@ class AssistController:
             raise RuntimeError("settle() between compute() and commit()")
         for name, block in self._blocks.items():
             block.steady_state(theta_h_rad if BLOCK_INPUT[name] == _THETA else motor_torque_nm)
+        self._bicycle_state[:] = new_bicycle_state()  # the observer restarts from the next sample, blend 0
 
     def reset(self) -> None:
         """Zero every state (after a non-finite value, before a new run)."""
         for block in self._blocks.values():
             block.reset()
+        self._bicycle_state[:] = new_bicycle_state()
         self._pending = False
 
     def state_is_finite(self) -> bool:
@@ -562,7 +688,7 @@ def controller_state_space(
     est_C = sum(w * C_blocks[n] for n, w in ESTIMATE_WEIGHTS.items())
     est_D = sum(w * D_blocks[n] for n, w in ESTIMATE_WEIGHTS.items())
     weights, w_est, w_sensor = law_weights(config)
-    if config.mode is AssistMode.DOB and config.friction_compensation_nm:
+    if config.standstill_law is AssistMode.DOB and config.friction_compensation_nm:
         weights = {**weights, VELOCITY_BLOCK: weights.get(VELOCITY_BLOCK, 0.0) + config.friction_slope_nms_per_rad}
     law_C = w_est * est_C + sum((w * C_blocks[n] for n, w in weights.items()), np.zeros(n_total))
     law_D = w_est * est_D + sum((w * D_blocks[n] for n, w in weights.items()), np.zeros(3))

@@ -74,6 +74,11 @@ class SafeCause(str, Enum):
     beyond the protocol's limits."""
 
 
+def _or_nan(value: float | None) -> float:
+    """A sample's optional value as the kernels take it: NaN when absent."""
+    return math.nan if value is None else value
+
+
 def cause_from_health(health: Health) -> SafeCause | None:
     """The safe-state cause implied by a sample's health flags (None when usable)."""
     if health & Health.HW_FAULT:
@@ -477,7 +482,9 @@ class LoopCore:
             if self._needs_settle:
                 self.controller.settle(sample.theta_h_rad, self.limiter.last_applied_nm)
                 self._needs_settle = False
-            out = self.controller.compute(sample.theta_h_rad, tau if tau is not None and math.isfinite(tau) else 0.0)
+            out = self.controller.compute(sample.theta_h_rad, tau if tau is not None and math.isfinite(tau) else 0.0,
+                                          sample.theta_m_rad, _or_nan(sample.roll_rad), _or_nan(sample.roll_rate_rad_s),
+                                          _or_nan(sample.speed_m_s))
             command, estimate = out.motor_torque_cmd_nm, out.rider_torque_est_nm
             computed = True
             if not (math.isfinite(command) and math.isfinite(estimate)):

@@ -40,6 +40,7 @@ class SensorSample:
         rider_torque_nm: torque-sensor reading of the rider torque T_H, N·m (None if absent).
         roll_rad: bike roll angle from the IMU, rad (None when the backend has none).
         roll_rate_rad_s: roll rate, rad/s (None when the backend has none).
+        speed_m_s: forward speed from the wheel-speed sensor, m/s (None when the backend has none).
         age_s: how old the per-tick sensor values (encoders, torque sensor) are, s: the time
             since their frame arrived (0 for an ideal simulated sensor).
         health: `Health` flags.
@@ -52,6 +53,7 @@ class SensorSample:
     rider_torque_nm: float | None
     roll_rad: float | None = None
     roll_rate_rad_s: float | None = None
+    speed_m_s: float | None = None
     age_s: float = 0.0
     health: Health = Health.OK
     detail: str = ""

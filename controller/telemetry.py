@@ -38,9 +38,11 @@ FIELDS: tuple[str, ...] = (
     "assist_torque_nm",
     "roll_rad",
     "roll_rate_rad_s",
+    "speed_m_s",
     "safe_state",
 )
-"""Columns, SI units as named; absent values (no IMU, no torque sensor) are NaN; safe_state is 0/1."""
+"""Columns, SI units as named; absent values (no IMU, no torque sensor, no wheel-speed sensor) are NaN;
+safe_state is 0/1. Readers address columns by name (`COLUMN`), never by position."""
 
 N_FIELDS = len(FIELDS)
 COLUMN: dict[str, int] = {name: i for i, name in enumerate(FIELDS)}
@@ -56,7 +58,7 @@ def telemetry_row(
     """The row of one tick: the sample (None when read() failed), T̂_H, the law's T_M and the applied T_M (N·m)."""
     flag = 1.0 if safe else 0.0
     if sample is None:
-        return (None, None, None, None, None, None, applied_nm, None, None, flag)
+        return (None, None, None, None, None, None, applied_nm, None, None, None, flag)
     return (
         sample.t_s,
         sample.theta_h_rad,
@@ -67,6 +69,7 @@ def telemetry_row(
         applied_nm,
         sample.roll_rad,
         sample.roll_rate_rad_s,
+        sample.speed_m_s,
         flag,
     )
 

@@ -36,7 +36,8 @@ from typing import Any, Literal, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.assist import AssistConfig, PreparedConfig, controller_commit, controller_compute
+from controller.assist import AssistConfig, BicycleArrays, PreparedConfig, controller_commit, controller_compute
+from controller.bicycle_assist import bicycle_commit, blend_bicycle
 from controller.conditions import ChirpExcitation, torque_chirp
 from controller.kernels import kernel, torque_chirp_kernel
 from controller.limiter import LimiterConfig, limiter_step
@@ -45,7 +46,7 @@ from controller.injection import Injection, TorqueSource
 from controller.loop import Event, LoopCore, SafeCause, TickInputs
 from controller.oscillation import OscillationConfig, oscillation_update
 from controller.sections import states_finite
-from controller.telemetry import N_FIELDS
+from controller.telemetry import COLUMN, N_FIELDS
 from hwio import kernels as kn
 from hwio.sim import SimBike, SimConfig
 
@@ -150,6 +151,9 @@ class BatchRun:
 
     Attributes:
         rows: one telemetry row per tick (`controller.telemetry.FIELDS` columns), shape (ticks, N_FIELDS).
+        rider_torque_true_nm: the simulation's true rider torque T_H at each row's t_k, N·m, shape
+            (ticks,) — not a telemetry column (no real bike has it): for the analysis of a bike
+            without a torque sensor, whose rider_torque_nm column is NaN.
         events: LoopCore's events, in order (t = simulated time, s).
         safety: the safe-state machine at the end (`SafetyState.as_dict`).
         saturated_ticks: ticks on which the limiter changed the command.
@@ -161,7 +165,13 @@ class BatchRun:
     safety: dict[str, object]
     saturated_ticks: int
     compiled_ticks: int
+    rider_torque_true_nm: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
 
+
+# the telemetry columns fast_ticks writes, by name (module constants: numba compiles them in)
+_T_S, _THETA_H, _THETA_M, _RIDER_TORQUE = COLUMN["t_s"], COLUMN["theta_h_rad"], COLUMN["theta_m_rad"], COLUMN["rider_torque_nm"]
+_ESTIMATE, _COMMAND, _APPLIED = COLUMN["rider_torque_est_nm"], COLUMN["assist_cmd_nm"], COLUMN["assist_torque_nm"]
+_ROLL, _ROLL_RATE, _SPEED, _SAFE = COLUMN["roll_rad"], COLUMN["roll_rate_rad_s"], COLUMN["speed_m_s"], COLUMN["safe_state"]
 
 EXCITATION_SIZE = 8
 """[on, t0_s, then torque_chirp's six parameters in its order] (the kernel's excitation array)."""
@@ -179,19 +189,25 @@ def _excitation_array(excitation: Excitation | None) -> NDArray[np.float64]:
         " float64[:, ::1], float64[:, ::1], int64[:, ::1], int64, float64[::1], float64[::1],"
         " float64[::1], float64[::1], float64[::1], float64[::1], boolean,"
         " boolean, boolean, float64, float64[::1],"
-        " float64[:, ::1], float64[::1], float64[::1])")
+        " float64[:, ::1], float64[::1], float64[::1], float64[::1],"
+        " boolean, float64[::1], float64[::1], float64[::1], float64[::1])")
 def fast_ticks(n, rows, row0, st, p, rp, table, coef, cstate, bounds, n_theta, plan, outputs,  # type: ignore[no-untyped-def]
                lim_cfg, lim_st, osc_cfg, osc_st, monitor, safe, cut, dt_s, excitation,
-               cstate_saved, lim_saved, osc_saved):
+               cstate_saved, lim_saved, osc_saved, true_torque, bicycle, btable, bparams, bstate, bstate_saved):
     """Up to `n` ticks of read → LoopCore.tick's steady path → write, rows from `row0` on (see the
-    module docstring); `safe`/`cut`: the latched safe state and an e-stop's cut, as LoopCore has them.
+    module docstring); `safe`/`cut`: the latched safe state and an e-stop's cut, as LoopCore has them;
+    `true_torque[r]`: the simulation's true rider torque of row r (N·m, beside the rows); `bicycle`:
+    the bicycle law runs (`AssistController.bicycle_arrays`: btable, bparams, bstate), as compute/commit run it.
+
+    A bike without a torque sensor measures NaN with a healthy state: a normal tick here (the law
+    gets 0 N·m for it, as LoopCore gives it for None), so it does not fall back to Python.
 
     Returns (ticks done, of them saturated, 1 if it stopped at an abnormal tick whose sample is read
     and waits for LoopCore.tick, else 0).
     """
     saturated_ticks = 0
     for i in range(n):
-        t_s, theta, theta_m, tau, roll, roll_rate, _, health = kn.sim_read(st, p, rp, table)
+        t_s, theta, theta_m, tau, roll, roll_rate, speed, _, health = kn.sim_read(st, p, rp, table)
         if health != kn.HEALTH_OK or not math.isfinite(theta):
             return i, saturated_ticks, 1
         cstate_saved[:, :] = cstate
@@ -199,6 +215,10 @@ def fast_ticks(n, rows, row0, st, p, rp, table, coef, cstate, bounds, n_theta, p
         osc_saved[:] = osc_st
         command, estimate = controller_compute(coef, cstate, bounds, n_theta, plan, outputs, theta,
                                                tau if math.isfinite(tau) else 0.0)
+        if bicycle:
+            bstate_saved[:] = bstate
+            command, estimate = blend_bicycle(btable, bparams, bstate, command, estimate, theta, theta_m, roll,
+                                              roll_rate, speed)
         extra = 0.0
         if excitation[0] != 0.0 and not safe:
             extra = torque_chirp_kernel(t_s - excitation[1], excitation[2], excitation[3], excitation[4],
@@ -211,6 +231,8 @@ def fast_ticks(n, rows, row0, st, p, rp, table, coef, cstate, bounds, n_theta, p
             applied, saturated, _ = limiter_step(lim_cfg, lim_st, total, dt_s, safe, safe and cut)
             committed = applied - extra
             controller_commit(coef, cstate, bounds, n_theta, committed if math.isfinite(committed) else applied)
+            if bicycle:
+                bicycle_commit(btable, bparams, bstate, committed if math.isfinite(committed) else applied)
             normal = states_finite(cstate)
             if normal and monitor and not safe:
                 normal = oscillation_update(osc_cfg, osc_st, theta, applied, saturated) == 0
@@ -218,22 +240,36 @@ def fast_ticks(n, rows, row0, st, p, rp, table, coef, cstate, bounds, n_theta, p
             cstate[:, :] = cstate_saved
             lim_st[:] = lim_saved
             osc_st[:] = osc_saved
+            if bicycle:
+                bstate[:] = bstate_saved
             return i, saturated_ticks, 1
         if saturated:
             saturated_ticks += 1
         kn.sim_write(st, p, applied)
         r = row0 + i
-        rows[r, 0] = t_s
-        rows[r, 1] = theta
-        rows[r, 2] = theta_m
-        rows[r, 3] = tau
-        rows[r, 4] = estimate
-        rows[r, 5] = command
-        rows[r, 6] = applied
-        rows[r, 7] = roll
-        rows[r, 8] = roll_rate
-        rows[r, 9] = 1.0 if safe else 0.0
+        rows[r, _T_S] = t_s
+        rows[r, _THETA_H] = theta
+        rows[r, _THETA_M] = theta_m
+        rows[r, _RIDER_TORQUE] = tau  # NaN without a torque sensor, as telemetry_row's None is stored
+        rows[r, _ESTIMATE] = estimate
+        rows[r, _COMMAND] = command
+        rows[r, _APPLIED] = applied
+        rows[r, _ROLL] = roll
+        rows[r, _ROLL_RATE] = roll_rate
+        rows[r, _SPEED] = speed
+        rows[r, _SAFE] = 1.0 if safe else 0.0
+        true_torque[r] = st[kn.S_RIDER_TRUE]
     return n, saturated_ticks, 0
+
+
+_NO_BICYCLE = np.zeros(1)
+
+
+def _bicycle_arguments(arrays: BicycleArrays | None) -> tuple[Any, ...]:
+    """fast_ticks's bicycle-law arguments: (runs?, table, parameters, state, a buffer to save the state in)."""
+    if arrays is None:
+        return False, _NO_BICYCLE, _NO_BICYCLE, _NO_BICYCLE, np.zeros(1)
+    return True, arrays.table, arrays.parameters, arrays.state, np.empty_like(arrays.state)
 
 
 class _Run:
@@ -287,6 +323,8 @@ def run(spec: RunSpec, compiled: bool = True) -> BatchRun:
     r = _Run(spec)
     core, bike = r.core, r.bike
     rows = np.full((spec.ticks, N_FIELDS), np.nan)
+    true_torque = np.full(spec.ticks, np.nan)
+    state = bike.arrays[0]  # the bike's state array for its life (configure replaces only the rider's arrays)
     controller, limiter = core.controller.arrays, core.limiter.arrays
     monitor = core.monitor.arrays if core.monitor is not None else (np.zeros(1), np.zeros(1))
     saved = (np.empty_like(controller.state), np.empty_like(limiter[1]), np.empty_like(monitor[1]))
@@ -302,15 +340,18 @@ def run(spec: RunSpec, compiled: bool = True) -> BatchRun:
                 done, saturated, stopped = fast_ticks(
                     end - row, rows, row, st, p, rp, table, controller.coef, controller.state, controller.bounds,
                     controller.n_theta, controller.plan, controller.outputs, limiter[0], limiter[1], monitor[0],
-                    monitor[1], core.monitor is not None, core.safety.latched, cut, r.dt_s, excitation, *saved)
+                    monitor[1], core.monitor is not None, core.safety.latched, cut, r.dt_s, excitation, *saved,
+                    true_torque, *_bicycle_arguments(core.controller.bicycle_arrays))
                 core.ticks += done
                 core.saturated_ticks += saturated
                 compiled_ticks += done
                 row += done
                 if stopped:
                     rows[row] = r.python_tick(fresh=False)
+                    true_torque[row] = state[kn.S_RIDER_TRUE]
                     row += 1
             else:
                 rows[row] = r.python_tick(fresh=True)
+                true_torque[row] = state[kn.S_RIDER_TRUE]
                 row += 1
-    return BatchRun(rows, r.events, core.safety.as_dict(), core.saturated_ticks, compiled_ticks)
+    return BatchRun(rows, r.events, core.safety.as_dict(), core.saturated_ticks, compiled_ticks, true_torque)

@@ -20,7 +20,10 @@ Staleness. Each sample carries `age_s`, the age of its per-tick (1 kHz) values o
 process's clock. Older than `stale_after_s` (default 1.5 ms: one cycle missed) marks the
 sample STALE — a sensor gap, graded by the loop (hold, ramp, latch; controller.loop); a
 100 Hz frame (IMU, drive status) older than `slow_stale_after_s` (default 50 ms) marks it
-STATUS_STALE (the drive's faults can no longer be seen: the loop latches).
+STATUS_STALE (the drive's faults can no longer be seen: the loop latches). The wheel speed
+(`WheelSpeed`, 100 Hz) is optional: no assist depends on it alone, so a WheelSpeed frame older than
+`slow_stale_after_s`, never received, or reporting its fault bit gives `speed_m_s` None (counted),
+never a stale number and never an unusable sample.
 
 Tap. `frame_tap(msg, is_tx)`, if given, sees every accepted-or-not frame received and every
 command sent (the loop process copies them to shared memory for the run's can.asc).
@@ -48,6 +51,7 @@ from hwio.frames import (
     IMU,
     MOTOR_TORQUE_CMD,
     RIDER_TORQUE,
+    WHEEL_SPEED,
     AliveCounterCheck,
     FrameCodec,
     FrameError,
@@ -58,6 +62,8 @@ TORQUE_CMD_LIMIT_NM = 32.767
 """Largest torque the command frame can carry, N·m."""
 FAST_FRAMES = (ENCODERS, RIDER_TORQUE)
 SLOW_FRAMES = (IMU, DRIVE_STATUS)
+OPTIONAL_FRAMES = (WHEEL_SPEED,)
+"""Frames whose loss only makes their value absent (None), never the sample stale or unusable."""
 
 
 class CanBike(BikeIO):
@@ -69,12 +75,13 @@ class CanBike(BikeIO):
         bitrate: bit/s (ignored by interfaces without one, e.g. virtual).
         encoder_counts_per_rev: encoder resolution, counts/rev (must match the bike).
         stale_after_s: age limit of the 1 kHz sensor frames, s.
-        slow_stale_after_s: age limit of the 100 Hz frames (IMU, drive status), s.
+        slow_stale_after_s: age limit of the 100 Hz frames (IMU, drive status, wheel speed), s.
         rx_wait_s: how long `read()` waits for a new sensor cycle, s (the loop's watchdog).
         frame_tap: called with every frame received and every command sent, and whether it was sent.
         counter_max_delta: alive-counter steps accepted between two frames (2 = one may be lost).
         torque_sensor: False when the bike has no rider-torque sensor (rider_torque_nm None).
         imu: False when the bike has no IMU (roll None).
+        wheel_speed: False when the bike has no wheel-speed sensor (speed None, nothing counted).
         clock: monotonic time source, s (tests inject a fake one).
         bus: an already open bus to use instead of opening one (not shut down by close()).
         **bus_options: passed to `can.Bus` (host, port, receive_own_messages, …).
@@ -94,6 +101,7 @@ class CanBike(BikeIO):
         counter_max_delta: int = 2,
         torque_sensor: bool = True,
         imu: bool = True,
+        wheel_speed: bool = True,
         clock: Callable[[], float] = time.monotonic,
         bus: can.BusABC | None = None,
         frame_tap: Callable[[can.Message, bool], None] | None = None,
@@ -111,6 +119,7 @@ class CanBike(BikeIO):
         self._rx_wait_s = rx_wait_s
         self._torque_sensor = torque_sensor
         self._imu = imu
+        self._wheel_speed = wheel_speed
         self._clock = clock
         self._frame_tap = frame_tap
         self.cycles_last_read = 0
@@ -125,9 +134,11 @@ class CanBike(BikeIO):
                 "recv_errors": 0,
                 "commands_clamped": 0,
                 "nonfinite_commands": 0,
+                "wheel_speed_stale": 0,
+                "wheel_speed_faults": 0,
             }
         )
-        self._checks = {name: AliveCounterCheck(counter_max_delta) for name in (*FAST_FRAMES, *SLOW_FRAMES)}
+        self._checks = {name: AliveCounterCheck(counter_max_delta) for name in (*FAST_FRAMES, *SLOW_FRAMES, *OPTIONAL_FRAMES)}
         self._latest: dict[str, dict[str, Any]] = {}
         self._received_at: dict[str, float] = {}
         self._cycle_seen = False
@@ -303,6 +314,8 @@ class CanBike(BikeIO):
                 health |= Health.HW_FAULT
                 details.append("IMU fault")
 
+        speed = self._speed(now)
+
         status = self._latest.get(DRIVE_STATUS)
         if status:
             faults = [name[5:] for name in DRIVE_FAULT_SIGNALS if status.get(name)]
@@ -332,10 +345,26 @@ class CanBike(BikeIO):
             rider_torque_nm=rider_torque,
             roll_rad=roll,
             roll_rate_rad_s=roll_rate,
+            speed_m_s=speed,
             age_s=age,
             health=health,
             detail="; ".join(details),
         )
+
+    def _speed(self, now: float) -> float | None:
+        """The wheel speed, m/s, or None: no sensor, no frame yet, a frame older than
+        slow_stale_after_s (counted: a held speed would be a lie) or one flagging a fault (counted).
+        Never a health flag: the sample stays usable without it."""
+        frame = self._latest.get(WHEEL_SPEED) if self._wheel_speed else None
+        if frame is None:
+            return None
+        if self._age(WHEEL_SPEED, now) > self._slow_stale_after_s:
+            self._counters.extra["wheel_speed_stale"] += 1
+            return None
+        if frame.get("WheelSpeedFault"):
+            self._counters.extra["wheel_speed_faults"] += 1
+            return None
+        return float(frame["Speed"])
 
     def _bus_state_is_error(self) -> bool:
         try:

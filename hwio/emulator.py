@@ -12,9 +12,10 @@ Pacing (`pacing`):
                0 N·m and flagged in DriveStatus (FaultCommandTimeout): the drive's own hard
                stop when its controller goes silent.
 
-A sensor cycle is RiderTorque, then every 10th cycle Imu and DriveStatus, then Encoders
-last: the Encoders frame closes the cycle (CanBike waits for it). The first cycle (t = 0)
-is published by `start_cycle()` before any command.
+A sensor cycle is RiderTorque, then every 10th cycle Imu, WheelSpeed and DriveStatus, then
+Encoders last: the Encoders frame closes the cycle (CanBike waits for it). The first cycle (t = 0)
+is published by `start_cycle()` before any command. A simulated bike without a torque sensor
+(`torque_sensor` False) sends no RiderTorque frames, as such a bike would.
 
 In-process: `BikeEmulator(bus, sim)` with `poll()` from the test's own thread (fully
 deterministic), or `start()`/`stop()` for a background thread. Across processes, without
@@ -49,6 +50,7 @@ from hwio.frames import (
     IMU,
     MOTOR_TORQUE_CMD,
     RIDER_TORQUE,
+    WHEEL_SPEED,
     AliveCounterCheck,
     FrameCodec,
     FrameError,
@@ -58,7 +60,9 @@ from hwio.sim import SimBike
 
 TWO_PI = 2.0 * math.pi
 SLOW_FRAME_DIVIDER = 10
-"""Imu and DriveStatus go out every 10th cycle (100 Hz at 1 kHz)."""
+"""Imu, WheelSpeed and DriveStatus go out every 10th cycle (100 Hz at 1 kHz)."""
+SPEED_LIMIT_M_S = 32.767
+"""Largest speed the WheelSpeed frame can carry, m/s."""
 DRIVE_STATE_RUNNING = 1
 
 
@@ -81,7 +85,7 @@ def _counts(angle_rad: float, counts_per_rad: float) -> int | None:
 
 
 class BikeEmulator:
-    """SimBike as the drive, encoders, torque sensor and IMU of the bike; see the module docstring.
+    """SimBike as the drive, encoders, torque sensor, IMU and wheel-speed sensor of the bike; see the module docstring.
 
     Args:
         bus: any python-can bus (virtual, socketcand server, socketcan …).
@@ -167,7 +171,8 @@ class BikeEmulator:
         handlebar_counts = _counts(sample.theta_h_rad, per_count)
         motor_counts = _counts(sample.theta_m_rad, per_count)
         self._encoder_fault = handlebar_counts is None or motor_counts is None
-        self._send(RIDER_TORQUE, {"RiderTorque": round(_clamp(sample.rider_torque_nm, 32.767), 3), "TorqueSensorFault": 0})
+        if sample.rider_torque_nm is not None:  # None: the simulated bike has no torque sensor, nothing to send
+            self._send(RIDER_TORQUE, {"RiderTorque": round(_clamp(sample.rider_torque_nm, 32.767), 3), "TorqueSensorFault": 0})
         if self._cycle % SLOW_FRAME_DIVIDER == 0:
             self._send(
                 IMU,
@@ -177,6 +182,9 @@ class BikeEmulator:
                     "ImuFault": 0,
                 },
             )
+            speed = sample.speed_m_s
+            speed_ok = speed is not None and math.isfinite(speed)  # else the sensor reports a fault, not a number
+            self._send(WHEEL_SPEED, {"Speed": round(_clamp(speed, SPEED_LIMIT_M_S), 3), "WheelSpeedFault": int(not speed_ok)})
             faults = {
                 "FaultCommandTimeout": int(self._command_timed_out),
                 "FaultCommandInvalid": int(self._last_command_invalid),

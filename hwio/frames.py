@@ -34,6 +34,7 @@ ENCODERS = "Encoders"
 RIDER_TORQUE = "RiderTorque"
 IMU = "Imu"
 DRIVE_STATUS = "DriveStatus"
+WHEEL_SPEED = "WheelSpeed"
 
 COUNTER_SIGNAL = "AliveCounter"
 CHECKSUM_SIGNAL = "Checksum"

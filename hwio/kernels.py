@@ -39,9 +39,11 @@ from hwio.rider_balance import preview_rider_step
  S_MOTOR_CMD, S_TICK, S_T, S_STARTED, S_WRITES, S_NONFINITE_COMMANDS,
  S_MEAS_THETA_H, S_MEAS_THETA_M, S_MEAS_TORQUE, S_MEAS_AGE, S_HEALTH,  # the sample of the last read
  S_PREV_VALID, S_PREV_THETA_H, S_PREV_THETA_M, S_PREV_TORQUE,  # the measurement the transport delay holds back
- S_RIDER_HELD) = range(23)  # fmt: skip
-"""The slalom rider's torque held over the current period, N·m."""
-S_ROLLING = 23
+ S_RIDER_HELD,  # the slalom rider's torque held over the current period, N·m
+ S_RIDER_TRUE) = range(24)  # fmt: skip
+"""S_RIDER_TRUE: the rider torque T_H at the last sample's t_k before the sensor (no offset, noise or delay), N·m:
+the simulation's truth, kept for analysis (`hwio.batch`), never part of the sample."""
+S_ROLLING = 24
 """The rolling bike's state (`hwio.rolling`, STATE_SIZE values) from here."""
 S_PREVIEW = S_ROLLING + rolling.STATE_SIZE
 """The slalom rider's state (`hwio.rider_balance`, PREVIEW_STATE_SIZE values) from here."""
@@ -55,8 +57,10 @@ HEALTH_OK, HEALTH_NOT_FINITE, HEALTH_FALLEN = 0.0, 1.0, 2.0
  P_KT, P_MAX_TWIST, P_LEAN_PER_SIN, P_STATIC_ROLL, P_TAU_ROLL,
  P_MOTOR_MAX, P_PER_COUNT, P_NOISE, P_OFFSET, P_DELAY, P_SEED_LO, P_SEED_HI,
  P_TODDLER, P_TODDLER_AMPLITUDE, P_TODDLER_START, P_TODDLER_END, P_TODDLER_WINDOW_RATE, P_TODDLER_SHAKE_RATE,
- P_SPEED_SET, P_FALLEN_ROLL) = range(33)  # fmt: skip
-P_ROLLING = 33
+ P_SPEED_SET, P_FALLEN_ROLL, P_TORQUE_SENSOR) = range(34)  # fmt: skip
+"""P_TORQUE_SENSOR: 1.0 when the bike has a rider-torque sensor; 0.0: the measured torque is NaN (the
+sample's health stays HEALTH_OK: a bike without the sensor is a normal bike, SimBike flags it)."""
+P_ROLLING = 34
 """The rolling bike's parameters (`hwio.rolling.pack_params`, PARAM_SIZE values) from here."""
 P_SIZE = P_ROLLING + rolling.PARAM_SIZE
 TODDLER_NONE, TODDLER_SHOVE, TODDLER_SHAKE = 0.0, 1.0, 2.0
@@ -230,7 +234,8 @@ def roll_now(st, p):  # type: ignore[no-untyped-def]
 @kernel("void(float64[::1], float64[::1], float64[::1], float64[::1])")
 def measure(st, p, rp, table):  # type: ignore[no-untyped-def]
     """The sample at t_k into S_MEAS_*: quantised encoders, the torque sensor (offset, seeded noise
-    of this tick), the transport delay, and the health of the state."""
+    of this tick; NaN on a bike without one), the transport delay, and the health of the state; the
+    true rider torque into S_RIDER_TRUE."""
     if p[P_ROLLING_BIKE] != 0.0:
         bike = st[S_ROLLING:S_ROLLING + rolling.STATE_SIZE]
         if int(rp[R_KIND]) == SLALOM:  # the rider looks at the bike now and decides the torque for the period
@@ -255,7 +260,9 @@ def measure(st, p, rp, table):  # type: ignore[no-untyped-def]
     if math.isfinite(theta_h) and math.isfinite(theta_m):
         theta_h = np.rint(theta_h / per_count) * per_count
         theta_m = np.rint(theta_m / per_count) * per_count
-    torque = rider_torque_now(st, p, rp, table) + p[P_OFFSET]
+    true_torque = rider_torque_now(st, p, rp, table)
+    st[S_RIDER_TRUE] = true_torque
+    torque = true_torque + p[P_OFFSET]
     if p[P_NOISE] > 0.0:
         torque += gaussian_noise(p[P_SEED_LO], p[P_SEED_HI], st[S_TICK]) * p[P_NOISE]
     age = 0.0
@@ -267,20 +274,31 @@ def measure(st, p, rp, table):  # type: ignore[no-untyped-def]
         st[S_PREV_VALID] = 1.0
     else:
         st[S_PREV_VALID] = 0.0
+    if p[P_TORQUE_SENSOR] == 0.0:  # no sensor: after the delay line, so fitting one later delivers at once
+        torque = math.nan
     st[S_MEAS_THETA_H], st[S_MEAS_THETA_M], st[S_MEAS_TORQUE], st[S_MEAS_AGE] = theta_h, theta_m, torque, age
     st[S_HEALTH] = health
 
 
-SampleValues = "UniTuple(float64, 8)"
-"""(t_s, θ_H, θ_M, T_H measured, roll, roll rate, age_s, S_HEALTH): a sample's numbers, as the kernels return them."""
+SampleValues = "UniTuple(float64, 9)"
+"""(t_s, θ_H, θ_M, T_H measured (NaN: no torque sensor), roll, roll rate, speed m/s, age_s, S_HEALTH): a
+sample's numbers, as the kernels return them (the order of `controller.sample.SensorSample`'s fields)."""
+
+
+@kernel("float64(float64[::1], float64[::1])")
+def speed_now(st, p):  # type: ignore[no-untyped-def]
+    """The forward speed (m/s) the (ideal) wheel-speed sensor reads: the rolling bike's, 0 on the standstill rig."""
+    if p[P_ROLLING_BIKE] != 0.0:
+        return st[S_ROLLING + rolling.SPEED]
+    return 0.0
 
 
 @kernel(f"{SampleValues}(float64[::1], float64[::1])")
 def sample_values(st, p):  # type: ignore[no-untyped-def]
     """The numbers of the sample the last `sim_read` measured (see SampleValues)."""
     roll, roll_rate = roll_now(st, p)
-    return (st[S_T], st[S_MEAS_THETA_H], st[S_MEAS_THETA_M], st[S_MEAS_TORQUE], roll, roll_rate, st[S_MEAS_AGE],
-            st[S_HEALTH])
+    return (st[S_T], st[S_MEAS_THETA_H], st[S_MEAS_THETA_M], st[S_MEAS_TORQUE], roll, roll_rate, speed_now(st, p),
+            st[S_MEAS_AGE], st[S_HEALTH])
 
 
 @kernel(f"{SampleValues}(float64[::1], float64[::1], float64[::1], float64[::1])")

@@ -33,7 +33,10 @@ identical numbers.
 Sensors as a real rig gives them: both encoders quantised to `encoder_counts_per_rev`,
 the torque sensor with a seeded Gaussian noise (counter-based: the noise of tick k depends
 only on the seed and k, `hwio.kernels.gaussian_noise`) and an offset, and optionally a
-one-sample transport delay (the sample then has age_s = one period).
+one-sample transport delay (the sample then has age_s = one period). `torque_sensor` False is a
+bike without the torque sensor (rider_torque_nm None, Health.NO_TORQUE_SENSOR). The IMU (roll,
+roll rate) and the wheel-speed sensor (`speed_m_s`: the rolling bike's forward speed, 0 at
+standstill) are ideal.
 
 The numerics of a period, of the sensors and of a command are the kernels of `hwio.kernels`
 on the bike's state and parameter arrays (`arrays`), the same ones the batch engine
@@ -130,6 +133,9 @@ class SimConfig:
             `spring` set's identified value.
         handlebar_held: the handlebar clamped to the frame (θ_H and ω_H frozen where they are),
             as for the spring and motor identification (controller.identification).
+        torque_sensor: the bike has a rider-torque sensor; False: the samples carry
+            rider_torque_nm None and Health.NO_TORQUE_SENSOR (usable: the loop runs on), the
+            kernels' measured torque is NaN, and `truth.rider_torque_nm` still holds T_H.
         stiction_ratio: static over Coulomb friction (1 = no extra breakaway torque).
         dry_friction_scale: multiplies f_H and f_M (0 = no dry friction, for linear checks).
         motor_max_torque_nm: what the drive can deliver, N·m (commands beyond are clipped).
@@ -147,6 +153,7 @@ class SimConfig:
     toddler: ToddlerGrab = field(default_factory=ToddlerGrab)
     spring_stiffness_nm_per_rad: float | None = None
     handlebar_held: bool = False
+    torque_sensor: bool = True
     stiction_ratio: float = 1.0
     dry_friction_scale: float = 1.0
     motor_max_torque_nm: float = 20.0
@@ -166,6 +173,8 @@ class SimConfig:
             raise ValueError(f"spring_stiffness_nm_per_rad must be None or within 1…1000 N·m/rad, got {k!r}")
         if not isinstance(self.handlebar_held, bool):
             raise ValueError(f"handlebar_held must be true or false, got {self.handlebar_held!r}")
+        if not isinstance(self.torque_sensor, bool):
+            raise ValueError(f"torque_sensor must be true or false, got {self.torque_sensor!r}")
         if self.rolling and self.handlebar_held:
             raise ValueError("handlebar_held is a standstill rig's clamp: it needs speed_m_s = 0")
         if self.rider_profile == "slalom" and not self.rolling:
@@ -383,6 +392,7 @@ class SimBike(BikeIO):
         p[kn.P_NOISE], p[kn.P_OFFSET] = sensors.torque_noise_nm, sensors.torque_offset_nm
         p[kn.P_DELAY] = sensors.transport_delay_samples
         p[kn.P_SEED_LO], p[kn.P_SEED_HI] = kn.seed_words(sensors.seed)
+        p[kn.P_TORQUE_SENSOR] = float(config.torque_sensor)
         self._pack_toddler(config.toddler)
         p[kn.P_SPEED_SET], p[kn.P_FALLEN_ROLL] = ground.speed_m_s, FALLEN_ROLL_RAD
         if rolling_params is not None:
@@ -487,17 +497,21 @@ class SimBike(BikeIO):
         """The sample the last `read()` returned (rebuilt from the state; nothing advances)."""
         return self._sample(kn.sample_values(self._state, self._params))
 
-    @staticmethod
-    def _sample(values: tuple[float, ...]) -> SensorSample:
-        t_s, theta_h, theta_m, torque, roll, roll_rate, age, health_code = values
+    def _sample(self, values: tuple[float, ...]) -> SensorSample:
+        t_s, theta_h, theta_m, torque, roll, roll_rate, speed, age, health_code = values
         health, detail = Health.OK, ""
         if health_code == kn.HEALTH_NOT_FINITE:
             health, detail = Health.IMPLAUSIBLE, "simulation state is not finite"
         elif health_code == kn.HEALTH_FALLEN:
             health, detail = Health.IMPLAUSIBLE, f"the bike fell over (roll beyond {math.degrees(FALLEN_ROLL_RAD):.0f}°)"
-        return SensorSample(t_s=t_s, theta_h_rad=theta_h, theta_m_rad=theta_m, rider_torque_nm=torque,
+        rider_torque: float | None = torque
+        if self._params[kn.P_TORQUE_SENSOR] == 0.0:
+            # a flag, not a fault (not in UNUSABLE): the loop runs on, with 0 N·m for the absent reading
+            rider_torque, health = None, health | Health.NO_TORQUE_SENSOR
+        return SensorSample(t_s=t_s, theta_h_rad=theta_h, theta_m_rad=theta_m, rider_torque_nm=rider_torque,
                             roll_rad=roll,  # the bike's lean (exact: an ideal IMU)
-                            roll_rate_rad_s=roll_rate, age_s=age, health=health, detail=detail)
+                            roll_rate_rad_s=roll_rate, speed_m_s=speed,  # ideal wheel-speed sensor: 0 at standstill
+                            age_s=age, health=health, detail=detail)
 
     # --- truth ---------------------------------------------------------------------------
 

@@ -15,6 +15,7 @@ SPRINGS: tuple[str, ...] = tuple(s.value for s in SpringType)
 Q_VARIANTS: tuple[str, ...] = tuple(q.value for q in QVariant)
 
 ModeName = Literal[MODES]  # type: ignore[valid-type]
+StandstillModeName = Literal[tuple(m for m in MODES if m != AssistMode.BICYCLE.value)]  # type: ignore[valid-type]
 SpringName = Literal[SPRINGS]  # type: ignore[valid-type]
 QVariantName = Literal[Q_VARIANTS]  # type: ignore[valid-type]
 SpringOrCustom = Literal[(*SPRINGS, "custom")]  # type: ignore[valid-type]

@@ -12,7 +12,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.limiter import SAFE_RAMP_MAX_S, TORQUE_LIMIT_CEILING_NM
 from controller.assist import (
+    BICYCLE_GAIN_RANGE,
     FRICTION_COMPENSATION_RANGE_NM,
+    HANDOVER_HYSTERESIS_RANGE_M_S,
+    HANDOVER_SPEED_RANGE_M_S,
+    HANDOVER_TIME_RANGE_S,
+    LOAD_SHARE_RANGE,
+    SEAT_LOAD_RANGE_KG,
     FRICTION_VELOCITY_RANGE_RAD_S,
     INJECTED_DAMPING_RANGE_NMS_PER_RAD,
     TARGET_DAMPING_RANGE_NMS_PER_RAD,
@@ -22,7 +28,7 @@ from controller.assist import (
 from controller.conditions import TUNING_FIELDS
 from controller.parameter_sets import NAME_PATTERN
 from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN, Q_DAMPING
-from server.api.names import ModeName, QVariantName, SpringName, SpringOrCustom
+from server.api.names import ModeName, QVariantName, SpringName, SpringOrCustom, StandstillModeName
 
 
 
@@ -56,6 +62,14 @@ class ConfigOut(BaseModel):
     velocity_filter_hz: float = Field(description="Corner of the handlebar-velocity estimate, Hz.")
     friction_compensation_nm: float = Field(description="Amplitude of the friction compensation, N·m (0: off).")
     friction_velocity_rad_s: float = Field(description="Handlebar speed at half the friction compensation, rad/s.")
+    standstill_mode: StandstillModeName = Field(description='With assist_mode "bicycle": the law below the hand-over speed.')
+    estimate_load: bool = Field(description="The bicycle law estimates the seat's load online (else seat_load_kg).")
+    bicycle_gain: float = Field(description="K_b of the bicycle law: N·m of assist per N·m of estimated rider torque.")
+    load_share: float = Field(description="c_L of the bicycle law: the share of the load's steering stiffness and damping returned.")
+    seat_load_kg: float = Field(description="The front seat's load, kg (the bicycle law's model when it does not estimate it).")
+    handover_speed_m_s: float = Field(description="v_on: above it the bicycle law takes over, m/s.")
+    handover_hysteresis_m_s: float = Field(description="v_on − v_off: below v_off the standstill law takes over, m/s.")
+    handover_time_s: float = Field(description="How long the blend from one law to the other takes, s.")
     stable: bool | None = Field(description="The guard's verdict: stable on the free handlebar and everywhere in the bike's envelope.")
     forced_unstable: bool = Field(description="An unstable configuration was applied with force.")
 
@@ -76,6 +90,18 @@ class TuningFields(_Strict):
                                             allow_inf_nan=False, description="Amplitude f_c of f_c·ω̂/(ω_s + |ω̂|), N·m.")
     friction_velocity_rad_s: float = Field(None, ge=FRICTION_VELOCITY_RANGE_RAD_S[0], le=FRICTION_VELOCITY_RANGE_RAD_S[1],
                                            allow_inf_nan=False, description="ω_s of the friction compensation, rad/s.")
+    bicycle_gain: float = Field(None, ge=BICYCLE_GAIN_RANGE[0], le=BICYCLE_GAIN_RANGE[1], allow_inf_nan=False,
+                                description="K_b of the bicycle law (N·m of assist per N·m of estimated rider torque).")
+    load_share: float = Field(None, ge=LOAD_SHARE_RANGE[0], le=LOAD_SHARE_RANGE[1], allow_inf_nan=False,
+                              description="c_L of the bicycle law: the share of the load's steering stiffness and damping returned.")
+    seat_load_kg: float = Field(None, ge=SEAT_LOAD_RANGE_KG[0], le=SEAT_LOAD_RANGE_KG[1], allow_inf_nan=False,
+                                description="The front seat's load, kg (the bicycle law's model when estimate_load is false).")
+    handover_speed_m_s: float = Field(None, ge=HANDOVER_SPEED_RANGE_M_S[0], le=HANDOVER_SPEED_RANGE_M_S[1], allow_inf_nan=False,
+                                      description="v_on of the bicycle law's speed schedule, m/s.")
+    handover_hysteresis_m_s: float = Field(None, ge=HANDOVER_HYSTERESIS_RANGE_M_S[0], le=HANDOVER_HYSTERESIS_RANGE_M_S[1],
+                                           allow_inf_nan=False, description="v_on − v_off, m/s (below v_on).")
+    handover_time_s: float = Field(None, ge=HANDOVER_TIME_RANGE_S[0], le=HANDOVER_TIME_RANGE_S[1], allow_inf_nan=False,
+                                   description="Duration of the blend between the laws, s.")
 
     def values(self) -> dict[str, float]:
         """The fields actually sent."""
@@ -91,6 +117,8 @@ class ConfigPatch(TuningFields):
                                description="Switch the controller's model to this parameter set (GET /api/parameter-sets); "
                                "the target handlebar stays. Applied before any other field of the change.")
     assist_mode: ModeName = Field(None, description="Assist law.")
+    standstill_mode: StandstillModeName = Field(None, description='With assist_mode "bicycle": the law below the hand-over speed.')
+    estimate_load: bool = Field(None, description="The bicycle law estimates the seat's load online.")
     proportional_gain: float = Field(None, ge=0.0, le=20.0, allow_inf_nan=False, description="Dimensionless.")
     q_variant: QVariantName = Field(None, description="Q(s) damping pair.")
     torque_limit_nm: float = Field(None, gt=0.0, le=TORQUE_LIMIT_CEILING_NM, allow_inf_nan=False, description="N·m.")
@@ -119,6 +147,9 @@ class SimPatch(BaseModel):
                                                       description="A custom spring's k, N·m/rad (null: the `spring` set's).")
     rider_profile: str = Field(None, min_length=1, max_length=64, description="Simulated rider profile (hold, alternating_30deg, sine, chirp, step, recorded).")
     rider_params: dict[str, Any] = Field(None, description="Keyword parameters of the rider profile.")
+    torque_sensor: bool = Field(None, description="The simulated bike has a rider-torque sensor (default true); false: "
+                                "rider_torque_nm is null in the state and NaN in the telemetry, the samples carry "
+                                "NO_TORQUE_SENSOR (the loop runs on), experiments report the simulation's true rider torque.")
 
     def changes(self) -> dict[str, Any]:
         out = {k: getattr(self, k) for k in self.model_fields_set}
@@ -136,6 +167,7 @@ class SimOut(BaseModel):
     rider_profile: str | None = Field(None, description="Simulated rider profile.")
     rider_params: dict[str, Any] | None = Field(None, description="Parameters of the rider profile.")
     spring_stiffness_nm_per_rad: float | None = Field(None, description="A custom spring's k, N·m/rad (null: the `spring` set's).")
+    torque_sensor: bool | None = Field(None, description="The simulated bike has a rider-torque sensor.")
     truth: dict[str, float] | None = Field(None, description="The simulated bike's true parameters at its current mass and "
                                            "spring (k_nm_per_rad, J_H_kgm2, C_H_nms_per_rad, f_H_nm, J_M_kgm2, C_M_nms_per_rad, "
                                            "f_M_nm: what an identification should find; sim only).")
@@ -153,6 +185,8 @@ class StateOut(BaseModel):
     assist_torque_nm: float | None = Field(description="Motor torque T_M applied (after the limiter), N·m.")
     roll_rad: float | None = Field(description="Bike roll angle, rad.")
     roll_rate_rad_s: float | None = Field(description="Roll rate, rad/s.")
+    speed_m_s: float | None = Field(description="Forward speed from the wheel-speed sensor, m/s (the simulated bike: "
+                                    "its speed, 0 at standstill).")
     safe_state: bool = Field(description="The loop is in the safe state (torque ramped to 0).")
     tick: int = Field(0, description="Ticks since start.")
 
@@ -191,6 +225,10 @@ class EstopPortOut(BaseModel):
     port: int
     pid: int | None = Field(description="The port process of the current loop process.")
     alive: bool
+    restarts: int = Field(0, description="Port processes started to replace one that died while its loop process ran "
+                          "(same port and URL: the server keeps the listening socket).")
+    last_exit: dict[str, Any] | None = Field(None, description="How the last port process that died ended: exit_code, "
+                                             "how (e.g. \"killed by signal SIGKILL\"), pid, t (s since the epoch).")
 
 
 class LoopProcessOut(BaseModel):

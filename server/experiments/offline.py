@@ -29,7 +29,7 @@ from controller.assist import AssistConfig, AssistMode
 from controller.conditions import HOLD_S, LAW_LEAD_S, ConditionSpec
 from controller.limiter import LimiterConfig
 from controller.telemetry import FIELDS
-from hwio.batch import Excitation, RunSpec, Segment, run
+from hwio.batch import BatchRun, Excitation, RunSpec, Segment, run
 from hwio.sim import SimConfig, apply_knobs
 from server.errors import Invalid
 from server.experiments.analysis import analysed_rows, condition_summary, frequency_response_result
@@ -37,6 +37,9 @@ from server.loop.changes import build_config, config_dict
 
 MAX_SEED = 2**32 - 1
 _CMD, _APPLIED = FIELDS.index("assist_cmd_nm"), FIELDS.index("assist_torque_nm")
+_RIDER = FIELDS.index("rider_torque_nm")
+TRUE_RIDER_TORQUE_SOURCE = "simulation truth (no torque sensor)"
+"""`rider_torque_source` of a condition on a bike without a torque sensor (else "torque sensor")."""
 
 
 @dataclass(frozen=True)
@@ -116,11 +119,28 @@ class ConditionResult:
     events: list[dict[str, Any]]
 
 
+def analysis_rows(cond: OfflineCondition, batch: BatchRun) -> tuple[np.ndarray, str]:
+    """The rows the metrics are computed from, and where their rider torque comes from.
+
+    With a torque sensor: the telemetry rows (the measured T_H, offset and noise included, as on
+    the real bike). Without one (`sim.torque_sensor` False) the telemetry's rider_torque_nm is NaN,
+    so a copy with the simulation's true T_H in that column (`BatchRun.rider_torque_true_nm`):
+    the rider-torque range and RMS, and the estimate's error, against what the rider really did.
+    The recorded rows stay the telemetry, NaN included (what such a bike can record).
+    """
+    if cond.sim.torque_sensor:
+        return batch.rows, "torque sensor"
+    rows = batch.rows.copy()
+    rows[:, _RIDER] = batch.rider_torque_true_nm
+    return rows, TRUE_RIDER_TORQUE_SOURCE
+
+
 def run_condition(cond: OfflineCondition, keep_rows: bool = True) -> ConditionResult:
     """Run one resolved condition (a pure function of `cond`; in a worker process)."""
     batch = run(cond.run_spec())
-    rows = batch.rows
+    rows, source = analysis_rows(cond, batch)
     summary = condition_summary(cond.spec, rows, cond.t0_s, simulated=True)
+    summary["rider_torque_source"] = source
     part = analysed_rows(cond.spec, rows, cond.t0_s)
     limited = np.abs(part[:, _CMD] - part[:, _APPLIED]) > 1e-9  # the limiter changed the command (NaN: no)
     summary.update(t0_s=cond.t0_s, mass_applied=True, late_start_s=0.0, seed=cond.seed,
@@ -130,9 +150,11 @@ def run_condition(cond: OfflineCondition, keep_rows: bool = True) -> ConditionRe
     frf = None
     if cond.spec.excitation is not None:
         frf = frequency_response_result(cond.spec, rows, cond.t0_s, cond.config)
+        if not cond.sim.torque_sensor and frf["injection"] == "rider":
+            frf["input"] = f"rider torque T_H ({TRUE_RIDER_TORQUE_SOURCE})"
         summary["frequency_response_band"] = frf["band"] | {"f_hz": None}
     events = [e.as_dict() for e in batch.events]
-    return ConditionResult(rows if keep_rows else None, summary, frf, events)
+    return ConditionResult(batch.rows if keep_rows else None, summary, frf, events)
 
 
 def point_metrics(summary: dict[str, Any]) -> dict[str, Any]:

@@ -36,6 +36,8 @@ CONFIG_FIELDS: tuple[str, ...] = (
     *LAW_FIELDS,
     "spring",
     "assist_mode",
+    "standstill_mode",
+    "estimate_load",
     "q_variant",
     "torque_limit_nm",
     "torque_slew_nm_per_s",
@@ -160,6 +162,12 @@ def build_config(base: AssistConfig, limits: LimiterConfig, changes: dict[str, A
             cfg = cfg.with_spring(_choice(key, value, _SPRINGS))
         elif key == "assist_mode":
             cfg_kw["mode"] = AssistMode(_choice(key, value, _MODES))
+        elif key == "standstill_mode":
+            cfg_kw["standstill_mode"] = AssistMode(_choice(key, value, _MODES))
+        elif key == "estimate_load":
+            if not isinstance(value, bool):
+                raise Invalid(f"estimate_load must be true or false, got {value!r}")
+            cfg_kw["estimate_load"] = value
         elif key == "q_variant":
             cfg_kw["q_variant"] = QVariant(_choice(key, value, _Q_VARIANTS))
         elif key == "sample_hz":
@@ -187,6 +195,8 @@ def config_dict(cfg: AssistConfig, limits: LimiterConfig, stable: bool | None, f
         "omega_c_hz": cfg.omega_c_hz,
         "spring": cfg.spring,
         "assist_mode": cfg.mode.value,
+        "standstill_mode": cfg.standstill_mode.value,
+        "estimate_load": cfg.estimate_load,
         "proportional_gain": cfg.proportional_gain,
         "torque_limit_nm": limits.max_abs_nm,
         "torque_slew_nm_per_s": limits.max_slew_nm_per_s,

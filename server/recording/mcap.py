@@ -71,6 +71,7 @@ _FIELD_DESCRIPTIONS: dict[str, str] = {
     "assist_torque_nm": "assist torque applied after the limiter, N·m",
     "roll_rad": "roll angle, rad (null: no IMU)",
     "roll_rate_rad_s": "roll rate, rad/s (null: no IMU)",
+    "speed_m_s": "forward speed from the wheel-speed sensor, m/s (null: no sensor, or its frame stale)",
     "safe_state": "1 while in the safe state, else 0",
 }
 

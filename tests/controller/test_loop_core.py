@@ -36,8 +36,8 @@ def _force_law(core: LoopCore, value: float) -> None:
     """Make the law return `value` (huge / NaN / inf) while the estimator state stays real."""
     real = core.controller.compute
 
-    def compute(theta: float, tau: float = 0.0) -> AssistOutput:
-        out = real(theta, tau)
+    def compute(theta: float, tau: float = 0.0, *bicycle_inputs: float) -> AssistOutput:
+        out = real(theta, tau, *bicycle_inputs)
         return AssistOutput(motor_torque_cmd_nm=value, rider_torque_est_nm=out.rider_torque_est_nm)
 
     core.controller.compute = compute  # type: ignore[method-assign]

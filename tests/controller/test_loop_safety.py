@@ -47,9 +47,9 @@ def _constant_law(core: LoopCore, value: float) -> list[tuple[float, float]]:
     asked: list[tuple[float, float]] = []
     real = core.controller.compute
 
-    def compute(theta: float, tau: float = 0.0) -> AssistOutput:
+    def compute(theta: float, tau: float = 0.0, *bicycle_inputs: float) -> AssistOutput:
         asked.append((theta, tau))
-        out = real(theta, tau)
+        out = real(theta, tau, *bicycle_inputs)
         return AssistOutput(motor_torque_cmd_nm=value, rider_torque_est_nm=out.rider_torque_est_nm)
 
     core.controller.compute = compute  # type: ignore[method-assign]

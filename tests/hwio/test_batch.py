@@ -52,6 +52,39 @@ def test_condition_3_with_the_dob() -> None:
     compiled, _ = assert_same_runs(spec)
     assert compiled.compiled_ticks == spec.ticks - 1  # only the first (settling) tick ran in Python
     assert not compiled.safety["safe_state"] and np.ptp(compiled.rows[:, COLUMN["assist_torque_nm"]]) > 0.1
+    assert np.all(compiled.rows[:, COLUMN["speed_m_s"]] == 0.0)  # the standstill rig's wheel speed
+
+
+def assert_same_truth(compiled: batch.BatchRun, python: batch.BatchRun) -> None:
+    assert compiled.rider_torque_true_nm.shape == (compiled.rows.shape[0],)
+    assert np.array_equal(compiled.rider_torque_true_nm, python.rider_torque_true_nm, equal_nan=True)
+
+
+@pytest.mark.parametrize("torque_sensor", [True, False])
+def test_the_torque_sensor_knob_on_off_and_changed_mid_run(torque_sensor: bool) -> None:
+    """Without a torque sensor the column is NaN and the ticks stay compiled (a healthy sample with
+    the law given 0 N·m), the true rider torque is beside the rows; the knob may change between ticks."""
+    dob = AssistConfig(mode="dob", omega_c_hz=8.0, target_inertia_kgm2=0.2)
+    spec = RunSpec(sim=sim(**CONDITION_3, torque_sensor=torque_sensor), config=dob,
+                   segments=(Segment(2000), Segment(2000, sim={"torque_sensor": not torque_sensor})))
+    compiled, python = assert_same_runs(spec)
+    assert_same_truth(compiled, python)
+    assert compiled.compiled_ticks == spec.ticks - 1 and not compiled.safety["safe_state"]
+    measured, true = compiled.rows[:, COLUMN["rider_torque_nm"]], compiled.rider_torque_true_nm
+    present, absent = (slice(0, 2000), slice(2000, None)) if torque_sensor else (slice(2000, None), slice(0, 2000))
+    assert np.isnan(measured[absent]).all() and np.isfinite(measured[present]).all()
+    assert np.isfinite(true).all() and np.ptp(true[absent]) > 1.0  # the rider still steers the bar
+    # where there is a sensor, it reads the truth plus its 0.5 N·m offset and 0.02 N·m noise
+    assert np.abs(measured[present] - 0.5 - true[present]).max() < 0.2
+    assert np.ptp(compiled.rows[absent, COLUMN["assist_torque_nm"]]) > 0.1  # the DOB needs no sensor
+
+
+def test_the_torque_sensor_law_without_a_sensor_commands_nothing() -> None:
+    spec = RunSpec(sim=sim(**CONDITION_3, torque_sensor=False), config=AssistConfig(mode="proportional", proportional_gain=1.0),
+                   segments=(Segment(2000),))
+    compiled, python = assert_same_runs(spec)
+    assert_same_truth(compiled, python)
+    assert np.all(compiled.rows[:, COLUMN["assist_cmd_nm"]] == 0.0) and compiled.compiled_ticks == spec.ticks - 1
 
 
 def test_the_torque_sensor_proportional_law() -> None:
@@ -105,9 +138,11 @@ def test_the_assist_path_chirp() -> None:
 def test_the_rolling_slalom_with_the_assist() -> None:
     spec = RunSpec(sim=sim(mass_kg=10.0, speed_m_s=3.0, rider_profile="slalom", rider_params={"cones": 3}),
                    config=AssistConfig(mode="proportional", proportional_gain=1.0), segments=(Segment(4000),))
-    compiled, _ = assert_same_runs(spec)
+    compiled, python = assert_same_runs(spec)
+    assert_same_truth(compiled, python)
     roll = compiled.rows[:, COLUMN["roll_rad"]]
     assert compiled.compiled_ticks == spec.ticks - 1 and 0.005 < np.abs(roll).max() < 0.5
+    assert np.abs(compiled.rows[:, COLUMN["speed_m_s"]] - 3.0).max() < 0.05  # the wheel speed: held near 3 m/s
 
 
 def test_a_rolling_bike_that_falls_over_and_a_non_finite_start_hand_their_ticks_to_python() -> None:
@@ -162,6 +197,8 @@ def pure_python_specs() -> list[RunSpec]:
                 segments=(Segment(300), Segment(300, excitation=chirp, limits=LimiterConfig(max_abs_nm=1.0)))),
         RunSpec(sim=sim(mass_kg=10.0, speed_m_s=3.0, rider_profile="slalom", rider_params={"cones": 2}),
                 config=AssistConfig(mode="proportional"), segments=(Segment(400),)),
+        RunSpec(sim=sim(**CONDITION_3, torque_sensor=False, transport_delay_samples=1), config=AssistConfig(mode="dob"),
+                segments=(Segment(200), Segment(100, sim={"torque_sensor": True}))),
     ]
 
 

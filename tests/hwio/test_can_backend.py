@@ -277,3 +277,73 @@ def test_a_frame_drained_late_is_as_old_as_its_arrival() -> None:
     finally:
         bike.close()
         tx.shutdown()
+
+
+def _emulated(sim: SimBike, **bike_options: object) -> tuple[Lockstep, BikeEmulator, list[int], can.BusABC]:
+    """A Lockstep CanBike on the emulator of `sim`, with a tap listing the IDs of the frames it received."""
+    channel = f"bike-{uuid.uuid4().hex}"
+    clock = FakeClock()
+    received: list[int] = []
+    bike = Lockstep(interface="virtual", channel=channel, rx_wait_s=0.0, clock=clock,
+                    frame_tap=lambda msg, tx: None if tx else received.append(msg.arbitration_id), **bike_options)
+    emulator_bus = can.Bus(interface="virtual", channel=channel)
+    emulator = BikeEmulator(emulator_bus, sim)
+    bike.emulator, bike.fake_clock = emulator, clock
+    emulator.start_cycle()
+    return bike, emulator, received, emulator_bus
+
+
+def test_the_emulator_sends_the_wheel_speed_at_100_hz_and_the_backend_gives_it() -> None:
+    from hwio.frames import ENCODERS, WHEEL_SPEED, FrameCodec
+
+    codec = FrameCodec()
+    bike, _, received, emulator_bus = _emulated(SimBike(mass_kg=10.0, speed_m_s=3.0, rider_profile="hold"))
+    try:
+        samples = _ticks(bike, 100)
+        assert received.count(codec.frame_id(WHEEL_SPEED)) == 10 and received.count(codec.frame_id(ENCODERS)) == 100
+        assert all(s.health == Health.OK for s in samples)
+        assert all(s.speed_m_s is not None and abs(s.speed_m_s - 3.0) <= 0.0005 for s in samples)  # 1 mm/s steps
+    finally:
+        bike.close()
+        emulator_bus.shutdown()
+
+
+def test_the_standstill_emulator_reports_zero_speed(rig: tuple[Lockstep, BikeEmulator]) -> None:
+    bike, _ = rig
+    assert all(s.speed_m_s == 0.0 for s in _ticks(bike, 15))
+
+
+def test_a_lost_wheel_speed_frame_makes_the_speed_none_and_the_assist_goes_on(rig: tuple[Lockstep, BikeEmulator]) -> None:
+    """The same loss as the IMU's in test_slow_frames_have_their_own_limit, without its STATUS_STALE."""
+    bike, emulator = rig
+    emulator.fault_injection["drop"] = {"WheelSpeed"}
+    samples = _ticks(bike, 80)
+    assert samples[30].speed_m_s == 0.0  # 30 ms old, limit 50 ms
+    assert samples[-1].speed_m_s is None and all(s.health == Health.OK and s.usable for s in samples)
+    assert bike.counters.extra["wheel_speed_stale"] > 0 and bike.counters.stale_samples == 0
+    emulator.fault_injection["drop"] = set()
+    assert _ticks(bike, 11)[-1].speed_m_s == 0.0  # the next frame (within 10 cycles) brings it back
+
+
+def test_a_bike_without_a_torque_sensor_sends_no_rider_torque_frames() -> None:
+    """The emulator of a sim without a torque sensor sends no RiderTorque; CanBike configured so
+    (torque_sensor=False) gives usable NO_TORQUE_SENSOR samples; configured with one, it waits for
+    the sensor it was told of: STALE, never a silent 0 N·m."""
+    from hwio.frames import RIDER_TORQUE, FrameCodec
+
+    rider_torque_id = FrameCodec().frame_id(RIDER_TORQUE)
+    bike, _, received, emulator_bus = _emulated(SimBike(mass_kg=10.0, torque_sensor=False), torque_sensor=False)
+    try:
+        samples = _ticks(bike, 20)
+        assert rider_torque_id not in received
+        assert all(s.health == Health.NO_TORQUE_SENSOR and s.usable and s.rider_torque_nm is None for s in samples)
+    finally:
+        bike.close()
+        emulator_bus.shutdown()
+    expecting, _, _, emulator_bus = _emulated(SimBike(mass_kg=10.0, torque_sensor=False))
+    try:
+        s = _ticks(expecting, 5)[-1]
+        assert s.health & Health.STALE and "RiderTorque never received" in s.detail
+    finally:
+        expecting.close()
+        emulator_bus.shutdown()

@@ -15,7 +15,7 @@ import pytest
 
 from controller.sample import Health
 from hwio.can_backend import TORQUE_CMD_LIMIT_NM, CanBike
-from hwio.frames import DRIVE_STATUS, ENCODERS, IMU, MOTOR_TORQUE_CMD, RIDER_TORQUE, FrameCodec
+from hwio.frames import DRIVE_STATUS, ENCODERS, IMU, MOTOR_TORQUE_CMD, RIDER_TORQUE, WHEEL_SPEED, FrameCodec
 
 STALE_S = 0.0015
 SLOW_STALE_S = 0.05
@@ -143,6 +143,79 @@ def test_a_bike_without_torque_sensor_or_imu_does_not_wait_for_them() -> None:
         s = r.bike.read()
         assert s.health == Health.NO_TORQUE_SENSOR and s.usable  # flagged, not a fault
         assert s.rider_torque_nm is None and s.roll_rad is None
+    finally:
+        r.close()
+
+
+def test_the_wheel_speed_is_decoded_and_none_until_its_first_frame(rig: Rig) -> None:
+    rig.cycle()
+    rig.slow()
+    before = rig.bike.read()
+    assert before.speed_m_s is None and before.health == Health.OK  # optional: never waited for
+    rig.send(WHEEL_SPEED, Speed=4.321)
+    rig.cycle()
+    s = rig.bike.read()
+    assert s.speed_m_s == pytest.approx(4.321, abs=1e-9) and s.health == Health.OK
+    assert rig.bike.counters.extra["wheel_speed_stale"] == rig.bike.counters.extra["wheel_speed_faults"] == 0
+
+
+@pytest.mark.parametrize("age_s, dropped", [(SLOW_STALE_S, False), (SLOW_STALE_S + 1e-6, True)])
+def test_a_stale_wheel_speed_is_none_and_the_sample_stays_usable(rig: Rig, age_s: float, dropped: bool) -> None:
+    rig.cycle()
+    rig.slow()
+    rig.send(WHEEL_SPEED, Speed=2.5)
+    rig.bike.read()
+    rig.clock.t += age_s
+    rig.cycle()
+    rig.slow()  # the IMU and the drive fresh: only the wheel speed is old
+    s = rig.bike.read()
+    assert s.health == Health.OK and s.usable and s.detail == ""
+    assert s.speed_m_s == (None if dropped else pytest.approx(2.5))
+    assert rig.bike.counters.extra["wheel_speed_stale"] == int(dropped)
+    assert rig.bike.counters.stale_samples == 0  # not a stale sample: nothing the loop must act on
+    rig.send(WHEEL_SPEED, Speed=1.25)  # the sensor is back
+    assert rig.bike.read().speed_m_s == pytest.approx(1.25)
+
+
+def test_a_wheel_speed_sensor_reporting_a_fault_gives_no_speed_and_no_hardware_fault(rig: Rig) -> None:
+    rig.cycle()
+    rig.slow()
+    rig.send(WHEEL_SPEED, Speed=3.0, WheelSpeedFault=1)
+    s = rig.bike.read()
+    assert s.speed_m_s is None and s.health == Health.OK
+    assert rig.bike.counters.extra["wheel_speed_faults"] == 1
+
+
+def test_wheel_speed_frames_failing_the_crc_or_the_counter_are_counted_and_never_used(rig: Rig) -> None:
+    rig.cycle()
+    rig.slow()
+    rig.send(WHEEL_SPEED, Speed=1.0)  # counter 0
+    assert rig.bike.read().speed_m_s == pytest.approx(1.0)
+    good = rig.codec.encode(WHEEL_SPEED, {"Speed": 9.0}, counter=1)
+    corrupted = bytearray(good.data)
+    corrupted[0] ^= 0x01
+    rig.tx.send(can.Message(arbitration_id=good.arbitration_id, data=bytes(corrupted), is_extended_id=False))
+    rig.tx.send(rig.codec.encode(WHEEL_SPEED, {"Speed": 8.0}, counter=0))  # a repeated counter: a frozen sender
+    rig.cycle()
+    s = rig.bike.read()
+    assert (rig.bike.counters.bad_checksum, rig.bike.counters.bad_counter) == (1, 1)
+    assert s.speed_m_s == pytest.approx(1.0) and s.health == Health.OK  # the last good value, neither bad one
+    rig.tx.send(good)  # the next in sequence is taken
+    assert rig.bike.read().speed_m_s == pytest.approx(9.0)
+
+
+def test_a_bike_without_a_wheel_speed_sensor_ignores_the_frame() -> None:
+    r = Rig(wheel_speed=False)
+    try:
+        r.cycle()
+        r.slow()
+        r.send(WHEEL_SPEED, Speed=3.0)
+        s = r.bike.read()
+        assert s.speed_m_s is None and s.health == Health.OK
+        r.clock.t += 1.0
+        r.cycle()
+        r.slow()
+        assert r.bike.read().speed_m_s is None and r.bike.counters.extra["wheel_speed_stale"] == 0
     finally:
         r.close()
 

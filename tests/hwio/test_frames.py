@@ -8,6 +8,7 @@ import pytest
 from hwio.frames import (
     ENCODERS,
     MOTOR_TORQUE_CMD,
+    WHEEL_SPEED,
     AliveCounterCheck,
     FrameCodec,
     FrameError,
@@ -83,9 +84,11 @@ def test_a_sender_replaying_two_frames_never_gets_through() -> None:
 
 def test_bus_load_of_the_frame_set() -> None:
     load = bus_load(1_000_000)
-    assert load.per_frame_hz == {"MotorTorqueCmd": 1000.0, "Encoders": 1000.0, "RiderTorque": 1000.0, "Imu": 100.0, "DriveStatus": 100.0}
-    assert load.nominal_fraction == pytest.approx(3200 * 111 / 1e6)
-    assert load.worst_case_fraction == pytest.approx(3200 * 135 / 1e6)
+    assert load.per_frame_hz == {"MotorTorqueCmd": 1000.0, "Encoders": 1000.0, "RiderTorque": 1000.0, "Imu": 100.0,
+                                 "DriveStatus": 100.0, "WheelSpeed": 100.0}
+    assert load.frames_per_s == 3300.0
+    assert load.nominal_fraction == pytest.approx(3300 * 111 / 1e6)
+    assert load.worst_case_fraction == pytest.approx(3300 * 135 / 1e6)  # 44.55 %: the figure of README and docs/hwio.md
     assert bus_load(500_000).worst_case_fraction > 0.8  # 500 kbit/s is too slow for this set
     assert worst_case_frame_bits(8) == 135
 
@@ -95,3 +98,37 @@ def test_exact_stuffed_length_lies_between_nominal_and_worst_case() -> None:
     for counts in (0, -1, 123456, -4_000_000):
         bits = frame_bits(codec.encode(ENCODERS, {"HandlebarCounts": counts, "MotorCounts": counts}))
         assert 111 <= bits <= 135
+
+
+def test_every_frame_has_an_id_of_its_own() -> None:
+    ids = [message.frame_id for message in load_database().messages]
+    assert len(ids) == len(set(ids)) and all(i < 0x800 for i in ids)  # standard 11-bit identifiers
+
+
+def test_the_wheel_speed_frame_round_trips_at_1_mm_per_s_with_its_fault_bit() -> None:
+    codec = FrameCodec()
+    message = load_database().get_message_by_name(WHEEL_SPEED)
+    assert message.frame_id == 0x104 and message.cycle_time == 10  # 100 Hz, like the IMU
+    for speed in (0.0, 3.0, 4.1234, -0.5, 32.767, -32.767):
+        frame = codec.decode(codec.encode(WHEEL_SPEED, {"Speed": round(speed, 3), "WheelSpeedFault": 0}))
+        assert frame.name == WHEEL_SPEED and frame.signals["Speed"] == pytest.approx(round(speed, 3), abs=5e-4)
+        assert frame.signals["WheelSpeedFault"] == 0
+    faulty = codec.decode(codec.encode(WHEEL_SPEED, {"Speed": 0.0, "WheelSpeedFault": 1}))
+    assert faulty.signals["WheelSpeedFault"] == 1
+    with pytest.raises(ValueError):
+        codec.encode(WHEEL_SPEED, {"Speed": 40.0})  # beyond the signal's range
+
+
+def test_the_wheel_speed_frame_counts_up_and_a_corrupted_one_fails_the_checksum() -> None:
+    codec = FrameCodec()
+    first, second = (codec.encode(WHEEL_SPEED, {"Speed": 2.0}) for _ in range(2))
+    assert (codec.decode(second).counter - codec.decode(first).counter) % 16 == 1
+    flipped = bytearray(first.data)
+    flipped[1] ^= 0x10
+    with pytest.raises(FrameError) as bad:
+        codec.decode(can.Message(arbitration_id=first.arbitration_id, data=bytes(flipped), is_extended_id=False))
+    assert bad.value.kind == "checksum"
+    with pytest.raises(FrameError) as moved:  # the IMU's payload under the WheelSpeed ID: the ID is in the CRC
+        imu = codec.encode("Imu", {"Roll": 0.1})
+        codec.decode(can.Message(arbitration_id=first.arbitration_id, data=imu.data, is_extended_id=False))
+    assert moved.value.kind == "checksum"

@@ -55,7 +55,19 @@ def test_the_torque_sensor_reads_the_rider_torque_plus_offset_plus_the_seeded_no
         sample = bike.read()
         truth_torque = bike.truth.rider_torque_nm
         assert sample.rider_torque_nm == truth_torque + 0.5 + kn.gaussian_noise(lo, hi, float(k)) * 0.05
+        assert bike.arrays[0][kn.S_RIDER_TRUE] == truth_torque  # the truth, kept beside the measurement
         bike.write(0.1)
+
+
+def test_without_a_torque_sensor_the_kernels_measure_nan_with_a_healthy_state() -> None:
+    bike = SimBike(mass_kg=10.0, torque_sensor=False)
+    st, p, rp, table = bike.arrays
+    for _ in range(50):
+        values = kn.sim_read(st, p, rp, table)
+        kn.sim_write(st, p, 0.2)
+    t_s, theta_h, theta_m, torque, roll, roll_rate, speed, age, health = values
+    assert math.isnan(torque) and health == kn.HEALTH_OK and speed == 0.0 and age == 0.0
+    assert math.isfinite(theta_h) and st[kn.S_RIDER_TRUE] == bike.truth.rider_torque_nm
 
 
 PROFILE_CASES = [
@@ -133,6 +145,7 @@ def _step_both(bike: SimBike, ticks: int, command: float) -> None:
         both(kn.sample_values, st, p)
         both(kn.rider_torque_now, st, p, rp, table)
         both(kn.roll_now, st, p)
+        both(kn.speed_now, st, p)
         both(kn.sim_write, st, p, command * math.sin(0.02 * k) if k % 250 else math.nan)
 
 
@@ -141,7 +154,8 @@ def _step_both(bike: SimBike, ticks: int, command: float) -> None:
     {"mass_kg": 3.0, "rider_profile": "chirp", "rider_params": {}, "grab_torque_nm": 4.0, "grab_start_s": 0.1,
      "transport_delay_samples": 1},
     {"mass_kg": 10.0, "rider_profile": "torque_chirp", "rider_params": {"amplitude_nm": 0.5}, "handlebar_held": True},
-], ids=["alternating", "chirp_toddler_delay", "held"])
+    {"mass_kg": 10.0, "torque_sensor": False, "transport_delay_samples": 1},
+], ids=["alternating", "chirp_toddler_delay", "held", "no_torque_sensor"])
 def test_the_standstill_period_kernels_equal_their_python_form(knobs: dict[str, object]) -> None:
     bike = SimBike(**knobs)
     _step_both(bike, 400, 3.0)

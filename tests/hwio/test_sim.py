@@ -11,6 +11,7 @@ from scipy.linalg import expm
 from controller.models import plant_state_space
 from controller.params import SPRING_STIFFNESS_NM_PER_RAD, TABLE_I_MOTOR, default_params, handlebar_for_mass
 from controller.sample import Health
+from hwio import kernels as kn
 from hwio.registry import open_backend
 from hwio.sim import SimBike
 from hwio.experiment import run_closed_loop
@@ -106,6 +107,39 @@ def test_encoders_are_quantised_and_torque_sensor_is_noisy_but_seeded() -> None:
     assert samples[-1].rider_torque_nm != truth_torque  # noise and offset
     again = SimBike(mass_kg=0.0, encoder_counts_per_rev=4096)
     assert [again.read().rider_torque_nm for _ in range(1500)] == [s.rider_torque_nm for s in samples]
+
+
+def test_a_bike_without_a_torque_sensor_samples_none_flagged_but_usable_and_the_truth_keeps_t_h() -> None:
+    with_sensor = SimBike(mass_kg=10.0)
+    without = SimBike(mass_kg=10.0, torque_sensor=False)
+    for _ in range(800):
+        a, b = with_sensor.read(), without.read()
+    assert b.rider_torque_nm is None and b.health == Health.NO_TORQUE_SENSOR and b.usable and b.detail == ""
+    assert (b.theta_h_rad, b.theta_m_rad, b.roll_rad) == (a.theta_h_rad, a.theta_m_rad, a.roll_rad)  # the same bike otherwise
+    assert without.truth.rider_torque_nm == with_sensor.truth.rider_torque_nm != 0.0  # the rider still pushes
+    st = without.arrays[0]
+    assert math.isnan(st[kn.S_MEAS_TORQUE]) and st[kn.S_RIDER_TRUE] == without.truth.rider_torque_nm
+    assert without.last_sample() == b
+    without.configure(torque_sensor=True)  # fitted between ticks: the next sample reads it
+    assert without.read().rider_torque_nm == pytest.approx(with_sensor.read().rider_torque_nm)
+
+
+def test_the_torque_sensor_knob_takes_only_a_bool() -> None:
+    bike = SimBike()
+    for bad in (0, 1, "false", None):
+        with pytest.raises(ValueError, match="torque_sensor"):
+            bike.configure(torque_sensor=bad)
+        assert bike.sim_config.torque_sensor is True
+    assert bike.configure(torque_sensor=False).torque_sensor is False and bike.sim_config.as_dict()["torque_sensor"] is False
+
+
+def test_without_a_torque_sensor_the_delayed_sample_has_no_torque_either() -> None:
+    bike = SimBike(mass_kg=10.0, torque_sensor=False, transport_delay_samples=1)
+    samples = [bike.read() for _ in range(5)]
+    assert all(s.rider_torque_nm is None and s.health == Health.NO_TORQUE_SENSOR for s in samples)
+    assert samples[-1].age_s == pytest.approx(0.001)
+    bike.configure(torque_sensor=True)  # the delay line held the readings: the first one is a number, not NaN
+    assert math.isfinite(bike.read().rider_torque_nm)  # type: ignore[arg-type]
 
 
 def test_transport_delay_returns_the_previous_measurement_with_its_age() -> None:

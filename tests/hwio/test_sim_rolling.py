@@ -90,3 +90,21 @@ def test_an_unbalanced_rolling_bike_falls_over_and_lies_there_implausible() -> N
 def test_bad_rolling_knobs_are_refused(knobs: dict[str, object]) -> None:
     with pytest.raises(ValueError):
         SimBike(**knobs)
+
+
+def test_the_wheel_speed_in_the_sample_is_the_rolling_bikes_and_zero_at_standstill() -> None:
+    bike = SimBike(mass_kg=10.0, rider_profile="hold", torque_noise_nm=0.0)
+    assert bike.read().speed_m_s == 0.0  # the standstill rig
+    bike.configure(speed_m_s=3.0)
+    sample = bike.read()
+    assert sample.speed_m_s == bike.arrays[0][kn.S_ROLLING + rolling.SPEED] == pytest.approx(3.0)
+    bike.configure(speed_m_s=5.0)  # the rider pedals up to it: v follows with τ_v = 2 s, no jump
+    speeds = []
+    for _ in range(1000):
+        speeds.append(bike.read().speed_m_s)
+        bike.write(0.0)
+    assert all(b > a for a, b in zip(speeds, speeds[1:]))
+    assert speeds[-1] == pytest.approx(5.0 - 2.0 * math.exp(-0.5), rel=1e-3)  # after 1 s
+    assert bike.last_sample().speed_m_s == speeds[-1] and bike.last_sample().health == Health.OK
+    bike.configure(speed_m_s=0.0)
+    assert bike.read().speed_m_s == 0.0

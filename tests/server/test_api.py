@@ -20,7 +20,7 @@ CONFIG_KEYS = {
 }
 STATE_KEYS = {
     "t_s", "theta_h_rad", "theta_m_rad", "rider_torque_nm", "rider_torque_est_nm",
-    "assist_torque_nm", "roll_rad", "roll_rate_rad_s", "safe_state",
+    "assist_torque_nm", "roll_rad", "roll_rate_rad_s", "speed_m_s", "safe_state",
 }
 
 
@@ -245,6 +245,31 @@ def test_state_body(sim_server: LiveServer) -> None:
     assert STATE_KEYS <= set(state)
     assert state["safe_state"] is False
     assert isinstance(state["t_s"], float) and state["t_s"] > 0
+    assert state["speed_m_s"] == 0.0  # the standstill rig's wheel speed
+
+
+def test_the_torque_sensor_knob_through_patch_sim(sim_server: LiveServer) -> None:
+    """PATCH /api/sim {"torque_sensor": false}: no torque reading in the state, the loop keeps
+    running (NO_TORQUE_SENSOR is no fault); a wrong type is a 422 that changes nothing."""
+    c = sim_server.client
+    spec = c.get("/openapi.json").json()["components"]["schemas"]["SimPatch"]["properties"]
+    assert spec["torque_sensor"]["type"] == "boolean" and "torque sensor" in spec["torque_sensor"]["description"]
+    assert c.get("/api/sim").json()["torque_sensor"] is True
+    try:
+        for bad in ({"torque_sensor": "false"}, {"torque_sensor": 0}, {"torque_sensor": None}):
+            r = c.patch("/api/sim", json=bad)
+            assert r.status_code == 422, (bad, r.text)
+            assert c.get("/api/sim").json()["torque_sensor"] is True
+        r = c.patch("/api/sim", json={"torque_sensor": False})
+        assert r.status_code == 200 and r.json()["torque_sensor"] is False, r.text
+        _wait_ticks(sim_server, 50)
+        state = c.get("/api/state").json()
+        assert state["rider_torque_nm"] is None and state["safe_state"] is False
+        assert isinstance(state["rider_torque_est_nm"], float)  # the estimator runs on without the sensor
+    finally:
+        assert c.patch("/api/sim", json={"torque_sensor": True}).status_code == 200
+    _wait_ticks(sim_server, 50)
+    assert isinstance(c.get("/api/state").json()["rider_torque_nm"], float)
 
 
 def test_estop_cuts_to_zero_then_reset(sim_server: LiveServer) -> None:

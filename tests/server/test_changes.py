@@ -13,6 +13,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from controller.assist import (
+    BICYCLE_GAIN_RANGE,
+    HANDOVER_HYSTERESIS_RANGE_M_S,
+    HANDOVER_SPEED_RANGE_M_S,
+    HANDOVER_TIME_RANGE_S,
+    LOAD_SHARE_RANGE,
+    SEAT_LOAD_RANGE_KG,
     FRICTION_COMPENSATION_RANGE_NM,
     FRICTION_VELOCITY_RANGE_RAD_S,
     INJECTED_DAMPING_RANGE_NMS_PER_RAD,
@@ -58,6 +64,14 @@ FIELD_VALUES: dict[str, st.SearchStrategy[Any]] = {
     "velocity_filter_hz": _within(*VELOCITY_FILTER_RANGE_HZ),
     "friction_compensation_nm": _within(*FRICTION_COMPENSATION_RANGE_NM),
     "friction_velocity_rad_s": _within(*FRICTION_VELOCITY_RANGE_RAD_S),
+    "bicycle_gain": _within(*BICYCLE_GAIN_RANGE),
+    "load_share": _within(*LOAD_SHARE_RANGE),
+    "seat_load_kg": _within(*SEAT_LOAD_RANGE_KG),
+    "handover_speed_m_s": _within(*HANDOVER_SPEED_RANGE_M_S),
+    "handover_hysteresis_m_s": _within(*HANDOVER_HYSTERESIS_RANGE_M_S),
+    "handover_time_s": _within(*HANDOVER_TIME_RANGE_S),
+    "standstill_mode": st.sampled_from([m.value for m in AssistMode]),
+    "estimate_load": st.booleans(),
     "spring": st.sampled_from([s.value for s in SpringType]),
     "assist_mode": st.sampled_from([m.value for m in AssistMode]),
     "q_variant": st.sampled_from([v.value for v in QVariant]),
@@ -80,6 +94,10 @@ def _direct(changes: dict[str, Any]) -> tuple[AssistConfig, LimiterConfig]:
         law["mode"] = AssistMode(changes["assist_mode"])
     if "q_variant" in changes:
         law["q_variant"] = QVariant(changes["q_variant"])
+    if "standstill_mode" in changes:
+        law["standstill_mode"] = AssistMode(changes["standstill_mode"])
+    if "estimate_load" in changes:
+        law["estimate_load"] = changes["estimate_load"]
     lim = {LIMIT_KEYS[k]: v for k, v in changes.items() if k in LIMIT_KEYS}
     return replace(cfg, **law), replace(LIMITS, **lim)
 
@@ -138,6 +156,11 @@ def test_no_change_is_the_same_configuration() -> None:
         ({"assist_mode": "turbo"}, "assist_mode must be one of"),
         ({"spring": "C"}, "spring must be one of"),
         ({"q_variant": 1}, "q_variant must be one of"),
+        ({"standstill_mode": "bicycle"}, "standstill_mode must be a standstill law"),
+        ({"standstill_mode": "turbo"}, "standstill_mode must be one of"),
+        ({"estimate_load": 1}, "estimate_load must be true or false"),
+        ({"handover_speed_m_s": 1.0, "handover_hysteresis_m_s": 1.5}, "handover_hysteresis_m_s must be below"),
+        ({"seat_load_kg": 16.0}, "seat_load_kg must be within"),
         ({"sample_hz": 500.0}, "sample_hz is fixed while the loop runs"),
         ({"sample_hz": "1000"}, "sample_hz must be a number"),
     ],

@@ -16,6 +16,7 @@ import pytest
 from controller.assist import AssistConfig
 from controller.conditions import SLALOM_SPEED_M_S, ChirpExcitation, custom_condition, named_condition, torque_chirp
 from controller.limiter import LimiterConfig
+from controller.telemetry import COLUMN, N_FIELDS
 from hwio.rider import Rider, RiderImpedance
 from hwio.sim import SimBike
 from server.errors import Invalid
@@ -110,7 +111,7 @@ def test_the_pump_detaches_a_failing_sink_and_free_run_switches(loop: Loop) -> N
     # contiguous blocks from the attach index on, each row complete
     assert seen.blocks[0][1] == first
     assert all(b[1] + len(b[0]) == c[1] for b, c in zip(seen.blocks, seen.blocks[1:]))
-    assert all(rows.shape[1] == 10 for rows, _ in seen.blocks)
+    assert all(rows.shape[1] == N_FIELDS for rows, _ in seen.blocks)
     assert loop.client.set_free_run(True) is True
     _wait_ticks(loop.client, 200)
     assert loop.client.status_snapshot()["free_run"] is True
@@ -120,12 +121,14 @@ def test_the_pump_detaches_a_failing_sink_and_free_run_switches(loop: Loop) -> N
 
 def test_row_buffer_counts_drops_and_losses() -> None:
     buf = RowBuffer(3)
-    rows = np.array([(float(i), np.nan, 0, 0, 0, 0, 0, np.nan, np.nan, 0) for i in range(5)])
+    rows = np.zeros((5, N_FIELDS))
+    rows[:, COLUMN["t_s"]] = np.arange(5.0)
+    rows[:, [COLUMN["theta_h_rad"], COLUMN["roll_rad"], COLUMN["roll_rate_rad_s"]]] = np.nan
     buf.offer_rows(rows[:2], 0)
     buf.lost(7, 9)
     buf.offer_rows(rows[2:], 9)
     assert buf.count == 3 and buf.dropped == 2 and buf.lost_rows == 7 and buf.latest_t_s() == 2.0
-    assert math.isnan(buf.rows[0, 1])
+    assert math.isnan(buf.rows[0, COLUMN["theta_h_rad"]])
 
 
 def test_conditions_definitions() -> None:

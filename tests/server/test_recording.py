@@ -32,10 +32,14 @@ REPO = Path(__file__).resolve().parents[2]
 # awkward floats (1/3, tiny, negative zero, NaN = absent sensor).
 ROW_SRC = """
 import math
+from controller.telemetry import FIELDS
 def make_row(i):
     nan = float("nan")
-    return (i * 1e-3, math.sin(i * 0.01), 1.0 / 3.0 + i, nan if i % 7 == 0 else -2.5e-300 * i,
-            0.1 * i, -0.0, math.pi * i, nan, 1e300 / (i + 1), float(i % 2))
+    by_name = {"t_s": i * 1e-3, "theta_h_rad": math.sin(i * 0.01), "theta_m_rad": 1.0 / 3.0 + i,
+               "rider_torque_nm": nan if i % 7 == 0 else -2.5e-300 * i, "rider_torque_est_nm": 0.1 * i,
+               "assist_cmd_nm": -0.0, "assist_torque_nm": math.pi * i, "roll_rad": nan,
+               "roll_rate_rad_s": 1e300 / (i + 1), "safe_state": float(i % 2)}
+    return tuple(by_name.get(name, -1.5e-3 * i) for name in FIELDS)  # any other column: still a function of i
 """
 _ns: dict[str, Any] = {}
 exec(ROW_SRC, _ns)
@@ -86,7 +90,7 @@ def test_round_trip_mcap_and_csv(tmp_path: Path) -> None:
     got = read_mcap(stats.mcap_path)
     assert got.complete and not got.notes
     np.testing.assert_array_equal(got.rows, _expected(n))  # exact floats; NaN ↔ null ↔ NaN
-    assert np.signbit(got.rows[:, 5]).all()  # -0.0 survives
+    assert np.signbit(got.rows[:, FIELDS.index("assist_cmd_nm")]).all()  # -0.0 survives
     np.testing.assert_array_equal(read_csv_rows(stats.csv_path), _expected(n))  # type: ignore[arg-type]
 
     kinds = [e["kind"] for e in got.events]

@@ -14,7 +14,7 @@ from typing import Any
 
 from controller.analysis import discrete_stability
 from controller.assist import AssistConfig
-from controller.telemetry import TelemetryRing
+from controller.telemetry import FIELDS, TelemetryRing
 
 
 class FakeRefused(Exception):
@@ -59,9 +59,11 @@ class FakeSource:
                 th = 0.0 if safe else 0.3 * math.sin(2 * math.pi * 0.5 * t)
                 tr = 1.5 * math.cos(2 * math.pi * 0.5 * t)
                 ta = 0.0 if safe else 0.8 * tr
-                self.telemetry.append(
-                    (t, th, th * 1.01, tr, tr * 0.97, ta, ta, 0.05 * math.sin(t), 0.05 * math.cos(t), 1.0 if safe else 0.0)
-                )
+                row = {"t_s": t, "theta_h_rad": th, "theta_m_rad": th * 1.01, "rider_torque_nm": tr,
+                       "rider_torque_est_nm": tr * 0.97, "assist_cmd_nm": ta, "assist_torque_nm": ta,
+                       "roll_rad": 0.05 * math.sin(t), "roll_rate_rad_s": 0.05 * math.cos(t), "speed_m_s": 0.0,
+                       "safe_state": 1.0 if safe else 0.0}
+                self.telemetry.append(tuple(row.get(name) for name in FIELDS))  # by name: any layout of FIELDS
                 k += 1
             time.sleep(0.01)
 
