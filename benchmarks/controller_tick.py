@@ -54,8 +54,9 @@ def _summary(ns: np.ndarray) -> dict[str, float]:
 
 
 def step_cost(mode: AssistMode, ticks: int) -> dict[str, float]:
-    """Estimator + law + limiter + commit per tick, µs."""
-    controller = AssistController(AssistConfig(mode=mode))
+    """Estimator + law + limiter + commit per tick, µs (the bicycle law rolling at 3 m/s with its load
+    known, so its observer runs and its blend is in)."""
+    controller = AssistController(AssistConfig(mode=mode, estimate_load=False))
     limiter = TorqueLimiter(LimiterConfig())
     theta, torque = _inputs(ticks)
     samples = np.empty(ticks, dtype=np.int64)
@@ -63,7 +64,7 @@ def step_cost(mode: AssistMode, ticks: int) -> dict[str, float]:
     controller.settle(theta[0], 0.0)
     for k in range(ticks):
         t0 = clock()
-        out = controller.compute(theta[k], torque[k])
+        out = controller.compute(theta[k], torque[k], theta[k], 0.5 * theta[k], 0.0, 3.0)
         applied = limiter.step(out.motor_torque_cmd_nm, 1e-3).applied_nm
         controller.commit(applied)
         samples[k] = clock() - t0

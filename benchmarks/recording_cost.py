@@ -34,7 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import finish, now_utc, parser  # noqa: E402
-from controller.telemetry import TelemetryRing  # noqa: E402
+from controller.telemetry import FIELDS, TelemetryRing  # noqa: E402
 from server.loop.pump import TelemetryPump  # noqa: E402
 from server.recording.capture import CaptureBuffer  # noqa: E402
 from server.recording.recorder import Recorder  # noqa: E402
@@ -44,8 +44,12 @@ BLOCK_ROWS = 10
 
 
 def _row(i: int) -> tuple[float, ...]:
+    """A plausible telemetry row of tick i, its columns by name (no IMU, standstill)."""
     t = i * 1e-3
-    return (t, math.sin(t), math.sin(t) * 0.9, 1.0 / 3.0 + t, 0.25 * t, -0.5, -0.49, math.nan, math.nan, 0.0)
+    values = {"t_s": t, "theta_h_rad": math.sin(t), "theta_m_rad": math.sin(t) * 0.9, "rider_torque_nm": 1.0 / 3.0 + t,
+              "rider_torque_est_nm": 0.25 * t, "assist_cmd_nm": -0.5, "assist_torque_nm": -0.49, "speed_m_s": 0.0,
+              "safe_state": 0.0}
+    return tuple(values.get(name, math.nan) for name in FIELDS)
 
 
 def _us(values_ns: list[int]) -> dict[str, float]:

@@ -100,6 +100,8 @@ SEAT_LOAD_RANGE_KG = (0.0, LOAD_MAX_KG)
 HANDOVER_SPEED_RANGE_M_S = (0.5, 8.0)
 HANDOVER_HYSTERESIS_RANGE_M_S = (0.1, 2.0)
 HANDOVER_TIME_RANGE_S = (0.1, 10.0)
+BICYCLE_DAMPING_RANGE_NMS_PER_RAD = (0.0, 5.0)
+BICYCLE_LOW_HZ_RANGE = (0.1, 10.0)
 VELOCITY_FILTER_DAMPING = math.sqrt(2.0)
 """a = 2ζ of the velocity estimate's low-pass (Butterworth: flat, no overshoot of ω̂_H)."""
 
@@ -152,6 +154,8 @@ class AssistConfig:
             half of f_c, rad/s.
         standstill_mode: with mode "bicycle", the law below the hand-over speed (not "bicycle").
         bicycle_gain: K_b of the bicycle law, N·m of assist per N·m of estimated rider torque.
+        bicycle_low_gain: K_lf, the bicycle law's further gain below `bicycle_low_hz`.
+        bicycle_low_hz: f_lf, the corner of that first-order low-pass, Hz.
         load_share: c_L of the bicycle law, the share of the load's steering torques returned (0 … 1).
         seat_load_kg: the load on the front seat, kg: the bicycle law's model when it does not
             estimate the load.
@@ -159,6 +163,7 @@ class AssistConfig:
         handover_speed_m_s: v_on, m/s: above it the bicycle law takes over.
         handover_hysteresis_m_s: v_on − v_off, m/s: below v_off the standstill law takes over.
         handover_time_s: how long the blend takes from one law to the other, s.
+        bicycle_damping_nms_per_rad: B_b, steering damping the bicycle law adds, N·m·s/rad.
     """
 
     plant: PlantParams = field(default_factory=default_params)
@@ -177,12 +182,15 @@ class AssistConfig:
     friction_velocity_rad_s: float = 0.5
     standstill_mode: AssistMode = AssistMode.DOB
     bicycle_gain: float = BicycleLaw.gain
+    bicycle_low_gain: float = BicycleLaw.low_gain
+    bicycle_low_hz: float = BicycleLaw.low_hz
     load_share: float = BicycleLaw.load_share
     seat_load_kg: float = BicycleLaw.seat_load_kg
     estimate_load: bool = BicycleLaw.estimate_load
     handover_speed_m_s: float = BicycleLaw.handover_speed_m_s
     handover_hysteresis_m_s: float = BicycleLaw.handover_hysteresis_m_s
     handover_time_s: float = BicycleLaw.handover_time_s
+    bicycle_damping_nms_per_rad: float = BicycleLaw.damping_nms_per_rad
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", AssistMode(self.mode))
@@ -190,6 +198,8 @@ class AssistConfig:
         if self.standstill_mode is AssistMode.BICYCLE:
             raise ValueError("standstill_mode must be a standstill law (off, proportional, proportional_estimated, dob), not 'bicycle'")
         _require_within("bicycle_gain", self.bicycle_gain, BICYCLE_GAIN_RANGE, "")
+        _require_within("bicycle_low_gain", self.bicycle_low_gain, BICYCLE_GAIN_RANGE, "")
+        _require_within("bicycle_low_hz", self.bicycle_low_hz, BICYCLE_LOW_HZ_RANGE, "Hz")
         _require_within("load_share", self.load_share, LOAD_SHARE_RANGE, "")
         _require_within("seat_load_kg", self.seat_load_kg, SEAT_LOAD_RANGE_KG, "kg")
         if not isinstance(self.estimate_load, bool):
@@ -199,6 +209,7 @@ class AssistConfig:
         if self.handover_hysteresis_m_s >= self.handover_speed_m_s:
             raise ValueError("handover_hysteresis_m_s must be below handover_speed_m_s (v_off = v_on − hysteresis > 0)")
         _require_within("handover_time_s", self.handover_time_s, HANDOVER_TIME_RANGE_S, "s")
+        _require_within("bicycle_damping_nms_per_rad", self.bicycle_damping_nms_per_rad, BICYCLE_DAMPING_RANGE_NMS_PER_RAD, "N·m·s/rad")
         object.__setattr__(self, "q_variant", QVariant(self.q_variant))
         if not (math.isfinite(self.sample_hz) and SAMPLE_HZ_MIN <= self.sample_hz <= SAMPLE_HZ_MAX):
             raise ValueError(f"sample_hz must be within {SAMPLE_HZ_MIN}…{SAMPLE_HZ_MAX}, got {self.sample_hz!r}")
@@ -233,8 +244,9 @@ class AssistConfig:
     @property
     def bicycle_law(self) -> BicycleLaw:
         """The bicycle law's settings (used when mode is "bicycle")."""
-        return BicycleLaw(self.bicycle_gain, self.load_share, self.seat_load_kg, self.estimate_load,
-                          self.handover_speed_m_s, self.handover_hysteresis_m_s, self.handover_time_s)
+        return BicycleLaw(self.bicycle_gain, self.bicycle_low_gain, self.bicycle_low_hz, self.load_share,
+                          self.seat_load_kg, self.estimate_load, self.handover_speed_m_s, self.handover_hysteresis_m_s,
+                          self.handover_time_s, self.bicycle_damping_nms_per_rad)
 
     @property
     def q(self) -> QFilter:

@@ -19,26 +19,36 @@ period, ZOH). Per tick: x̂ = x̂⁻ + L·(y − C·x̂⁻) in `compute`, x̂⁻
 lumped into the front frame by the parallel-axis theorem: sums of masses and mass moments), and
 the roll row of the bicycle carries no rider torque. So on the roll row
 (a₀ + m·a₁)·z = T_φ ≈ 0, z = [φ̈, δ̈, v·φ̇, v·δ̇, g·φ, g·δ, v²·φ, v²·δ] (each signal through the same
-second-order low-pass, so the derivatives exist), and m̂ = (−S₀₁ + w·m_prior)/(S₁₁ + w) with
-S₀₁ = Σ λᵏ(a₀·z)(a₁·z), S₁₁ = Σ λᵏ(a₁·z)²: exponentially forgetting least squares, regularised
-towards m_prior = 0 kg. The sums restart whenever the law hands over to the standstill law (a stop,
-where the toddler may be lifted off), so after every start the estimate grows from 0 kg: an
-under-estimate only assists less, an over-estimate would feed the load's torques back as if the
-rider made them (measured: the 10 kg law on an empty seat is a limit cycle). A rider's lean (a roll
+second-order low-pass, so the derivatives exist), and m̂ = −S₀₁/S₁₁ with S₀₁ = Σ λᵏ(a₀·z)(a₁·z),
+S₁₁ = Σ λᵏ(a₁·z)²: exponentially forgetting least squares (memory LOAD_MEMORY_S), updated only
+while the window's information S₁₁ is at least LOAD_INFORMATION_MIN (riding straight tells nothing
+of the load: the estimate holds). The sums restart whenever the law hands over to the standstill
+law (a stop, where the toddler may be lifted off), and the bicycle law waits for the estimate
+before it takes over: a wrong load is fed back as if the rider made its torques, and a few kg
+either way make the bike less stable (`controller.rolling_robustness`). A rider's lean (a roll
 torque from the hips) biases it; the simulated rider has none (see the README's findings).
 
 **Law** (what reaches the motor while rolling):
 
-    T_bike = K_b·T̂_H + c_L·(v·ΔC1_δ·q̇ + (g·ΔK0_δ + v²·ΔK2_δ)·q + ΔC_s·δ̇)
+    T_bike = τ(v)·(K_b·T̂_H + K_lf·LP(T̂_H)) − B_b·δ̂̇ + c_L·(v·ΔC1_δ·q̂̇ + (g·ΔK0_δ + v²·ΔK2_δ)·q̂ + ΔC_s·δ̂̇)
 
-K_b amplifies the rider's estimated torque (electric power steering's assist gain); the second term
-returns a share c_L of the load's own steering stiffness and damping (Δ = the loaded bike minus
-the empty one at m̂, the steer row), so the loaded bar is steered like the empty one. No
-acceleration is fed back (rendering a smaller inertia is what the standstill DOB cannot do robustly).
+K_b amplifies the rider's estimated torque (electric power steering's assist gain) and K_lf adds more
+of it below f_lf (LP: first order): the gain where the rider steers (a slalom's 0.2–1 Hz) is
+K_b + K_lf, where the rider's arms and reflexes close their own loop (3–5 Hz) only K_b — the
+amplified arm loop buzzes there otherwise (measured on the simulated rider at a flat gain of 1.3:
+0.8 N·m of 3–5 Hz assist at 5 m/s, 15 kg, which the oscillation monitor ends). B_b is the EPS's
+damping compensation. Because these terms act on T̂_H (and δ̂̇) only, hands off (T_H = 0, T̂_H → 0)
+the bike keeps its own modes — with the load known exactly; τ(v) (`speed_taper`) lowers the gains
+above 5 m/s, where a load estimate off by a kilogram already shows. c_L (default 0) would return a share of the load's own steering
+stiffness and damping (Δ = the loaded bike minus the empty one at m̂, the steer row): it lowers the
+rider's torque too but makes the hands-off bike less self-stable, so the rolling guard refuses it.
+No acceleration is fed back (rendering a smaller inertia is what the standstill DOB cannot do
+robustly).
 
 **Speed schedule.** T_M = (1 − s)·T_standstill + s·T_bike, the blend s moving towards 1 above
-v_on, towards 0 below v_off = v_on − hysteresis (and whenever roll, roll rate or speed are
-missing or the observer is not finite) at 1/τ per second: continuous in every signal, so the
+v_on once the load is known (the estimator's information S₁₁ has reached LOAD_INFORMATION_MIN
+since the last hand-over), towards 0 below v_off = v_on − hysteresis (and whenever roll, roll
+rate or speed are missing or the observer is not finite) at 1/τ per second: continuous in every signal, so the
 hand-over is bumpless; the standstill law (today's robust DOB, or the torque-sensor law when a
 sensor is fitted) keeps running underneath, as every block does in every mode.
 
@@ -83,24 +93,34 @@ IMU_VAR = 1e-8
 
 LOAD_FILTER_HZ = 5.0
 """Corner of the low-pass the load estimator's regressors go through, Hz."""
-LOAD_MEMORY_S = 0.3
+LOAD_MEMORY_S = 0.5
 """Time constant of the load estimator's forgetting, s."""
-LOAD_PRIOR_WEIGHT = 0.5
-"""w: the information (S₁₁ units, (N·m/kg)²) the 0 kg prior counts for."""
+LOAD_INFORMATION_MIN = 20.0
+"""S₁₁ ((N·m/kg)²) the load estimate needs before the bicycle law may take over: until the rider has
+steered enough for the roll row to tell the load, the law waits (an estimate off by a few kg
+makes the bike less stable, see `controller.rolling_robustness`)."""
+TAPER_START_M_S, TAPER_END_M_S, TAPER_FLOOR = 5.0, 7.0, 0.25
+"""The assist gains K_b, K_lf fall linearly from 1× at TAPER_START_M_S to TAPER_FLOOR× at TAPER_END_M_S
+and stay there (car EPS lowers its assist with speed too): at 7–8 m/s a load estimate 1 kg off
+made the hands-off bike measurably less stable at the full gain (`controller.rolling_robustness`)."""
+LOAD_WARMUP_S = 0.5
+"""After the observer (re)starts the estimator's filters settle this long (s) before it learns: they
+start at the measured angles with no rates, so a bike already leaning and steering looks like a
+jolt to them."""
 ESTIMATOR_MIN_SPEED_M_S = 1.0
 """Below this speed the load estimator does not learn (the bicycle model is not what holds the bike up)."""
 
 # parameter array layout
 (BP_DT, BP_GAIN, BP_LOAD_SHARE, BP_LOAD_KG, BP_ESTIMATE_LOAD, BP_V_ON, BP_V_OFF, BP_BLEND_RATE,
- BP_FILTER_W, BP_FILTER_Z, BP_FORGET, BP_PRIOR_W, BP_EST_MIN_V, BP_D_C10, BP_D_C11, BP_D_K0_10, BP_D_K0_11,
- BP_D_K2_10, BP_D_K2_11, BP_D_CS, BP_A0, ) = range(21)  # fmt: skip
+ BP_FILTER_W, BP_FILTER_Z, BP_FORGET, BP_EST_MIN_V, BP_D_C10, BP_D_C11, BP_D_K0_10, BP_D_K0_11,
+ BP_D_K2_10, BP_D_K2_11, BP_D_CS, BP_DAMPING, BP_LF_GAIN, BP_LF_ALPHA, BP_A0, ) = range(23)  # fmt: skip
 BP_A1 = BP_A0 + 8
 BP_SIZE = BP_A1 + 8
 # state array layout
 BS_X = 0
 (BS_LOAD, BS_S01, BS_S11, BS_PHI_F, BS_PHI_DF, BS_DELTA_F, BS_DELTA_DF, BS_BLEND, BS_TARGET, BS_VALID,
- BS_SPEED, BS_I0, BS_I1, BS_W00, BS_W01, BS_W10, BS_W11) = range(N_X, N_X + 17)  # fmt: skip
-BS_SIZE = BS_W11 + 1
+ BS_SPEED, BS_I0, BS_I1, BS_W00, BS_W01, BS_W10, BS_W11, BS_LOW, BS_KNOWN, BS_AGE) = range(N_X, N_X + 20)  # fmt: skip
+BS_SIZE = BS_AGE + 1
 
 
 @dataclass(frozen=True)
@@ -108,22 +128,29 @@ class BicycleLaw:
     """The rolling law's settings (validated by `controller.assist.AssistConfig`).
 
     Attributes:
-        gain: K_b, N·m of assist per N·m of estimated rider torque.
-        load_share: c_L, the share of the load's steering stiffness and damping returned (0 … 1).
+        gain: K_b, N·m of assist per N·m of estimated rider torque, at every frequency.
+        low_gain: K_lf, further assist per N·m of the estimate below `low_hz` (a first-order low-pass).
+        low_hz: f_lf, the corner of that low-pass, Hz.
+        load_share: c_L, the share of the load's steering stiffness and damping returned (0 … 1;
+            it makes the bike less self-stable hands off, so the rolling guard refuses it).
         seat_load_kg: the load on the front seat when it is not estimated, kg.
         estimate_load: estimate the load online (else `seat_load_kg`).
         handover_speed_m_s: v_on, above which the rolling law takes over, m/s.
         handover_hysteresis_m_s: v_on − v_off, m/s.
         handover_time_s: τ, the blend's time from one law to the other, s.
+        damping_nms_per_rad: B_b, steering damping the law adds, N·m·s/rad (on the observer's δ̇).
     """
 
-    gain: float = 1.3
-    load_share: float = 0.4
+    gain: float = 0.0
+    low_gain: float = 1.4
+    low_hz: float = 1.0
+    load_share: float = 0.0
     seat_load_kg: float = 10.0
     estimate_load: bool = True
     handover_speed_m_s: float = 1.5
     handover_hysteresis_m_s: float = 0.5
     handover_time_s: float = 1.0
+    damping_nms_per_rad: float = 0.0
 
 
 @lru_cache(maxsize=8)
@@ -189,8 +216,11 @@ def pack_parameters(law: BicycleLaw, dt_s: float, coefficients: NDArray[np.float
     bp[BP_V_ON], bp[BP_V_OFF] = law.handover_speed_m_s, law.handover_speed_m_s - law.handover_hysteresis_m_s
     bp[BP_BLEND_RATE] = dt_s / law.handover_time_s
     bp[BP_FILTER_W], bp[BP_FILTER_Z] = 2.0 * math.pi * LOAD_FILTER_HZ, math.sqrt(0.5)
-    bp[BP_FORGET], bp[BP_PRIOR_W], bp[BP_EST_MIN_V] = math.exp(-dt_s / LOAD_MEMORY_S), LOAD_PRIOR_WEIGHT, ESTIMATOR_MIN_SPEED_M_S
+    bp[BP_FORGET], bp[BP_EST_MIN_V] = math.exp(-dt_s / LOAD_MEMORY_S), ESTIMATOR_MIN_SPEED_M_S
     bp[BP_D_C10:BP_D_CS + 1] = coefficients[:7]
+    bp[BP_DAMPING] = law.damping_nms_per_rad
+    bp[BP_LF_GAIN] = law.low_gain
+    bp[BP_LF_ALPHA] = 1.0 - math.exp(-2.0 * math.pi * law.low_hz * dt_s)
     bp[BP_A0:BP_A0 + 8] = coefficients[7:15]
     bp[BP_A1:BP_A1 + 8] = coefficients[15:23]
     bp[BP_A0 + 4], bp[BP_A0 + 5] = GRAVITY_M_S2 * bp[BP_A0 + 4], GRAVITY_M_S2 * bp[BP_A0 + 5]  # K0 → g·K0
@@ -201,6 +231,16 @@ def pack_parameters(law: BicycleLaw, dt_s: float, coefficients: NDArray[np.float
 def new_state() -> NDArray[np.float64]:
     """A fresh state array: observer at rest, no load learnt, the standstill law in force (blend 0)."""
     return np.zeros(BS_SIZE)
+
+
+@kernel("float64(float64)")
+def speed_taper(speed_m_s):  # type: ignore[no-untyped-def]
+    """The assist gains' factor at a speed (m/s): 1 up to TAPER_START_M_S, TAPER_FLOOR from TAPER_END_M_S."""
+    if speed_m_s <= TAPER_START_M_S:
+        return 1.0
+    if speed_m_s >= TAPER_END_M_S:
+        return TAPER_FLOOR
+    return 1.0 - (1.0 - TAPER_FLOOR) * (speed_m_s - TAPER_START_M_S) / (TAPER_END_M_S - TAPER_START_M_S)
 
 
 @kernel("void(float64[::1], float64[::1], float64)")
@@ -242,9 +282,10 @@ def _entry(table, bs, k):  # type: ignore[no-untyped-def]
             + bs[BS_W10] * table[p10 + k] + bs[BS_W11] * table[p11 + k])
 
 
-@kernel("void(float64[::1], float64[::1], float64, float64, float64)")
-def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s):  # type: ignore[no-untyped-def]
-    """One step of the load estimator (see the module docstring) into bs[BS_LOAD]."""
+@kernel("void(float64[::1], float64[::1], float64, float64, float64, boolean)")
+def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s, learning):  # type: ignore[no-untyped-def]
+    """One step of the load estimator (see the module docstring): its filters always, the sums and
+    bs[BS_LOAD] only while `learning`."""
     h, w, z = bp[BP_DT], bp[BP_FILTER_W], bp[BP_FILTER_Z]
     pf, pdf, df, ddf = bs[BS_PHI_F], bs[BS_PHI_DF], bs[BS_DELTA_F], bs[BS_DELTA_DF]
     pa = w * w * (roll_rad - pf) - 2.0 * z * w * pdf
@@ -254,6 +295,8 @@ def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s):  # type: ignore[no-unty
     ddf += h * da
     df += h * ddf
     bs[BS_PHI_F], bs[BS_PHI_DF], bs[BS_DELTA_F], bs[BS_DELTA_DF] = pf, pdf, df, ddf
+    if not learning:
+        return
     v = speed_m_s
     r0 = (bp[BP_A0] * pa + bp[BP_A0 + 1] * da + bp[BP_A0 + 2] * v * pdf + bp[BP_A0 + 3] * v * ddf
           + bp[BP_A0 + 4] * pf + bp[BP_A0 + 5] * df + bp[BP_A0 + 6] * v * v * pf + bp[BP_A0 + 7] * v * v * df)
@@ -262,8 +305,9 @@ def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s):  # type: ignore[no-unty
     lam = bp[BP_FORGET]
     bs[BS_S01] = lam * bs[BS_S01] + r0 * r1
     bs[BS_S11] = lam * bs[BS_S11] + r1 * r1
-    load = -bs[BS_S01] / (bs[BS_S11] + bp[BP_PRIOR_W])  # the prior is 0 kg
-    bs[BS_LOAD] = 0.0 if load < 0.0 else (LOAD_MAX_KG if load > LOAD_MAX_KG else load)
+    if bs[BS_S11] >= LOAD_INFORMATION_MIN:  # else the window says too little: the estimate holds
+        load = -bs[BS_S01] / bs[BS_S11]
+        bs[BS_LOAD] = 0.0 if load < 0.0 else (LOAD_MAX_KG if load > LOAD_MAX_KG else load)
 
 
 @kernel("UniTuple(float64, 2)(float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64)")
@@ -283,18 +327,21 @@ def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate
     elif bs[BS_VALID] == 0.0:  # (re)start the observer at the measured state, at rest, no rider torque
         for k in range(N_X):
             bs[BS_X + k] = 0.0
+        bs[BS_LOW] = 0.0
         bs[BS_X + X_ROLL], bs[BS_X + X_ROLL_RATE] = roll_rad, roll_rate_rad_s
         bs[BS_X + X_STEER], bs[BS_X + X_MOTOR] = theta_h_rad, theta_m_rad
         bs[BS_PHI_F], bs[BS_DELTA_F] = roll_rad, theta_h_rad
         bs[BS_PHI_DF] = bs[BS_DELTA_DF] = 0.0
+        bs[BS_AGE] = 0.0
         bs[BS_VALID] = 1.0
     command = 0.0
     estimate = 0.0
     if bs[BS_VALID] != 0.0:
         bs[BS_SPEED] = speed_m_s
+        bs[BS_AGE] += bp[BP_DT]
         if bp[BP_ESTIMATE_LOAD] != 0.0:
-            if speed_m_s >= bp[BP_EST_MIN_V] and bs[BS_TARGET] != 0.0:
-                _learn_load(bp, bs, roll_rad, theta_h_rad, speed_m_s)
+            learning = speed_m_s >= bp[BP_EST_MIN_V] and bs[BS_TARGET] != 0.0 and bs[BS_AGE] >= LOAD_WARMUP_S
+            _learn_load(bp, bs, roll_rad, theta_h_rad, speed_m_s, learning)
         else:
             bs[BS_LOAD] = bp[BP_LOAD_KG]
         _locate(bp, bs, speed_m_s)
@@ -323,7 +370,10 @@ def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate
                                + (GRAVITY_M_S2 * bp[BP_D_K0_11] + v * v * bp[BP_D_K2_11]) * delta
                                + bp[BP_D_CS] * wdelta)
             estimate = bs[BS_X + X_RIDER]
-            command = bp[BP_GAIN] * estimate + bp[BP_LOAD_SHARE] * load_torque
+            bs[BS_LOW] = bs[BS_LOW] + bp[BP_LF_ALPHA] * (estimate - bs[BS_LOW])
+            taper = speed_taper(v)
+            command = (taper * (bp[BP_GAIN] * estimate + bp[BP_LF_GAIN] * bs[BS_LOW]) + bp[BP_LOAD_SHARE] * load_torque
+                       - bp[BP_DAMPING] * wdelta)
     # the schedule: hysteresis on the speed, a rate-limited blend
     if bs[BS_VALID] == 0.0 or speed_m_s <= bp[BP_V_OFF]:
         target = 0.0
@@ -332,10 +382,14 @@ def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate
     else:
         target = bs[BS_TARGET]
     if target == 0.0 and bs[BS_TARGET] != 0.0:  # handed over to the standstill law: the load may change
-        bs[BS_S01] = bs[BS_S11] = 0.0
+        bs[BS_S01] = bs[BS_S11] = bs[BS_KNOWN] = 0.0
         if bp[BP_ESTIMATE_LOAD] != 0.0:
             bs[BS_LOAD] = 0.0
     bs[BS_TARGET] = target
+    if bs[BS_S11] >= LOAD_INFORMATION_MIN:
+        bs[BS_KNOWN] = 1.0  # until the next hand-over to the standstill law
+    if target != 0.0 and bp[BP_ESTIMATE_LOAD] != 0.0 and bs[BS_KNOWN] == 0.0:
+        target = 0.0  # rolling, but the load is not known yet: the blend waits (the estimator learns meanwhile)
     step = bp[BP_BLEND_RATE]
     blend = bs[BS_BLEND]
     blend = blend + step if blend + step < target else (blend - step if blend - step > target else target)
@@ -366,3 +420,31 @@ def blend_bicycle(table, bp, bs, command_nm, estimate_nm, theta_h_rad, theta_m_r
                                                   speed_m_s)
     s = bs[BS_BLEND]
     return command_nm + s * (bike_command - command_nm), estimate_nm + s * (bike_estimate - estimate_nm)
+
+
+def observer_matrices(table: NDArray[np.float64], speed_m_s: float, load_kg: float
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(A_d, B_d, L) the kernels interpolate at (speed m/s, load kg): for the linear analysis."""
+    bs = new_state()
+    bs[BS_LOAD] = load_kg
+    _locate(np.zeros(BP_SIZE), bs, speed_m_s)
+    writable = np.array(table)  # the kernels' signature wants a writable array
+    entries = np.array([_entry(writable, bs, k) for k in range(POINT_SIZE)])
+    a = entries[:N_X * N_X].reshape(N_X, N_X)
+    b = entries[N_X * N_X:N_X * N_X + N_X]
+    gain = entries[N_X * N_X + N_X:].reshape(N_X, N_Y)
+    return a, b, gain
+
+
+def law_row(bp: NDArray[np.float64], speed_m_s: float, load_kg: float) -> tuple[NDArray[np.float64], float, float]:
+    """The law's linear part at (speed, load): (g over x̂ so T_bike = g·x̂ + K_lf·l, K_lf, α of the low-pass l)."""
+    v, m = speed_m_s, load_kg
+    share = bp[BP_LOAD_SHARE] * m
+    taper = speed_taper(v)
+    g = np.zeros(N_X)
+    g[X_RIDER] = taper * bp[BP_GAIN]
+    g[X_ROLL_RATE] = share * v * bp[BP_D_C10]
+    g[X_STEER_RATE] = share * (v * bp[BP_D_C11] + bp[BP_D_CS]) - bp[BP_DAMPING]
+    g[X_ROLL] = share * (GRAVITY_M_S2 * bp[BP_D_K0_10] + v * v * bp[BP_D_K2_10])
+    g[X_STEER] = share * (GRAVITY_M_S2 * bp[BP_D_K0_11] + v * v * bp[BP_D_K2_11])
+    return g, float(taper * bp[BP_LF_GAIN]), float(bp[BP_LF_ALPHA])

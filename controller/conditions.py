@@ -56,6 +56,7 @@ TUNING_FIELDS: tuple[str, ...] = (
     "target_inertia_kgm2", "target_damping_nms_per_rad", "q_lead", "injected_damping_nms_per_rad",
     "velocity_filter_hz", "friction_compensation_nm", "friction_velocity_rad_s",
     "bicycle_gain", "load_share", "seat_load_kg", "handover_speed_m_s", "handover_hysteresis_m_s", "handover_time_s",
+    "bicycle_damping_nms_per_rad", "bicycle_low_gain", "bicycle_low_hz",
 )
 """`AssistConfig` fields a condition's `law` may set beside mode, ω_c and K_p (the target
 handlebar, Q's lead, the terms after the DOB); their ranges are AssistConfig's."""
@@ -288,7 +289,8 @@ _TUNING_SYMBOLS = {"target_inertia_kgm2": "J_T", "target_damping_nms_per_rad": "
                    "injected_damping_nms_per_rad": "B_inj", "velocity_filter_hz": "f_ω",
                    "friction_compensation_nm": "f_c", "friction_velocity_rad_s": "ω_s", "bicycle_gain": "K_b",
                    "load_share": "c_L", "seat_load_kg": "m_seat", "handover_speed_m_s": "v_on",
-                   "handover_hysteresis_m_s": "Δv", "handover_time_s": "τ_h"}
+                   "handover_hysteresis_m_s": "Δv", "handover_time_s": "τ_h", "bicycle_damping_nms_per_rad": "B_b",
+                   "bicycle_low_gain": "K_lf", "bicycle_low_hz": "f_lf"}
 
 
 def _law_text(mode: str, omega_c_hz: float | None, gain: float | None, law: Mapping[str, float] | None = None) -> str:

@@ -15,6 +15,7 @@ from whichever request thread submits first. So a daemon thread in the worker wa
 from __future__ import annotations
 
 import os
+import signal
 import threading
 import time
 
@@ -47,3 +48,14 @@ def exit_with_parent() -> None:
         os._exit(0)  # reparented: the server is gone; nothing of a pure worker needs cleaning up
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def exit_how(code: int | None) -> str:
+    """The cause of a child process's end from its return code (Popen, multiprocessing: a signal
+    is negative): "killed by signal SIGKILL", "exit code 1", "exit code None" (still running)."""
+    if code is not None and code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"

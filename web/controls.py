@@ -149,8 +149,8 @@ class ClientControls:
         self.apply_button.on_click(self._on_apply)
         self.revert_button.on_click(self._on_revert)
         self.reset_button.on_click(self._on_reset)
-        # the token is checked when Unlock is pressed, not per keystroke: a failed check counts
-        # against this client's few attempts a second (server.api.auth.FailedAttempts)
+        # the token is checked when Unlock is pressed, not per keystroke: a wrong one counts
+        # against this client's free attempts (server.api.auth.FailedAttempts; the right one always passes)
         self.unlock_button.on_click(lambda _e: self._update_lock(self.token.value or None))
         for f in self.fields:
             if f.source == "config":
@@ -268,7 +268,8 @@ class ClientControls:
 
     def _on_estop(self, _event: Any) -> None:
         # Same rule as POST /api/estop: a write, so it needs the token when one is required
-        # (a stranger on the network must not be able to drop the assist mid-ride either).
+        # (a stranger on the network must not be able to drop the assist mid-ride either;
+        # the reasons: server/api/auth.py, "The e-stop needs the token too").
         if not self._writes_ok:
             self.message.content = "**Refused:** token required"
             return

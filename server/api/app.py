@@ -7,7 +7,7 @@ import sys
 from fastapi import FastAPI
 
 from server.api import errors
-from server.api.auth import AccessPolicy, FailedAttempts, resolve_token, writes_require_token
+from server.api.auth import MIN_TOKEN_CHARS, AccessPolicy, FailedAttempts, resolve_token, weak_token, writes_require_token
 from server.api.guard import AccessGuard, WriteAudit
 from server.api.lifespan import make_lifespan
 from server.api.routers import (
@@ -31,6 +31,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             file=sys.stderr,
             flush=True,
         )
+    elif weak_token(settings.token):
+        # guessing is slowed per attempt, not stopped (server/api/auth.py, "Failed attempts")
+        print(f"powersteer: warning: the configured token has fewer than {MIN_TOKEN_CHARS} characters; "
+              "a short token can be guessed", file=sys.stderr, flush=True)
     app = FastAPI(
         title="powersteer",
         version="0.1.0",

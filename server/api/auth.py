@@ -6,8 +6,31 @@ laptop's browser opens can send requests to 127.0.0.1.
 * **Tokens.** Reads are open. Writes (POST, PATCH, PUT, DELETE) need `Authorization: Bearer
   <token>` when a token is configured, when the server is bound to anything but loopback, and
   always with the real bike (backend "can"); `resolve_token` then generates one to be printed
-  at start, as Jupyter does. Compared in constant time; a client's run of failures is refused
-  with 429 beyond `FailedAttempts.per_s` a second; never logged, never put in a URL.
+  at start, as Jupyter does. Compared in constant time; never logged, never put in a URL.
+* **Failed attempts** (`FailedAttempts`) are slowed per attempt, never by locking the client
+  out: the right token is checked first and always passes, whatever the client sent before (the
+  operator's e-stop must not wait out a mistyped token). A request without a token is no guess
+  and is answered 401 at once, uncounted (a page opened before the token was pasted in). A wrong
+  token is counted for its client (IP address): the first `FREE_FAILURES` within
+  `FAILURE_WINDOW_S` are answered 401 at once; each further one 429 after a delay that doubles
+  from `BASE_DELAY_S` to `MAX_DELAY_S`; with `MAX_DELAYED` such answers pending for the client, 429
+  at once (a flood cannot hold connections). This slows a guesser that waits for its answers;
+  one that sends many guesses at once learns a right one at once — inherent when the right token
+  must always pass, so the real defence is the token's length: the generated one has 192 bits,
+  and a configured one shorter than `MIN_TOKEN_CHARS` is warned about at start.
+* **The e-stop needs the token too** wherever writes do (POST /api/estop, the e-stop port, the
+  view's button): a decision, with its reasons. (1) On the real bike an e-stop is not "only
+  safer": it drops the assist to 0 N·m within safe_ramp_s (≤ 50 ms), mid-manoeuvre with a child
+  on the front seat — the sudden loss of assist car power steering is designed against — so a
+  stranger must not be able to trigger it at will. (2) A token-less e-stop would let in exactly
+  the senders the token is for (scripts on the network when bound off loopback, other users of
+  the machine): the threat model's web pages and DNS-rebinding pages are refused by the
+  Host/Origin rules before any token is read, e-stops included. (3) The operator's e-stop carries
+  the token and is never refused for anything else (no throttle, no busy guard, no queue: the
+  failure throttle above never stands in the right token's way). (4) The rider does not depend on
+  it: brakes, the limiter, the oscillation monitor, supervision and the drive's command timeout
+  act without any request. (5) One rule for both backends: the simulated demo rehearses the
+  bike's. On the loopback demo without a token anyone local may e-stop, as for every write.
 * **Host.** A request whose Host names anything but this server is refused: that defeats DNS
   rebinding (an attacker's name resolved to 127.0.0.1 is not one of ours). IP literals are
   accepted when the server listens on every address (a browser only sends one it was pointed at).
@@ -22,6 +45,7 @@ laptop's browser opens can send requests to 127.0.0.1.
 from __future__ import annotations
 
 import ipaddress
+import math
 import secrets
 import socket
 import threading
@@ -83,28 +107,125 @@ def resolve_token(settings: Settings) -> tuple[Settings, bool]:
     return settings, False
 
 
-class FailedAttempts:
-    """Failed token attempts per client: more than `per_s` in the last second are refused outright."""
+FREE_FAILURES = 3
+"""Wrong tokens a client may present within FAILURE_WINDOW_S that are answered (401) at once."""
+FAILURE_WINDOW_S = 60.0
+"""How long a wrong token counts against its client, s."""
+BASE_DELAY_S = 0.25
+"""The delay of the first wrong token beyond the free ones, s; it doubles with each further one."""
+MAX_DELAY_S = 4.0
+"""The longest delay of a wrong token's answer, s."""
+MAX_DELAYED = 8
+"""Delayed answers a client may have pending at once; beyond, 429 at once (no connection held)."""
+MIN_TOKEN_CHARS = 16
+"""A configured token shorter than this is warned about at start (guessing is slowed, not stopped)."""
+TOKEN_REQUIRED_DETAIL = "a valid bearer token is required for writes"
 
-    def __init__(self, per_s: int = 3) -> None:
-        self.per_s = per_s
+
+@dataclass(frozen=True)
+class TokenRefusal:
+    """How to refuse a request whose token is missing or wrong (`FailedAttempts.refusal`).
+
+    Attributes:
+        status: 401 (missing, or a wrong token within the free ones) or 429 (a wrong token beyond).
+        detail: the answer's text.
+        delay_s: hold the answer this long before sending it, s (0: at once).
+        held: a delayed-answer slot of the client was taken: `FailedAttempts.release` it once answered.
+        recent: the client's wrong tokens within the window, this one included (0: no token sent).
+    """
+
+    status: int
+    detail: str
+    delay_s: float = 0.0
+    held: bool = False
+    recent: int = 0
+
+    def headers(self) -> dict[str, str]:
+        """The answer's extra headers: the Bearer challenge, and Retry-After on a 429."""
+        out = {"WWW-Authenticate": "Bearer"}
+        if self.status == 429:
+            out["Retry-After"] = str(max(1, math.ceil(self.delay_s or BASE_DELAY_S)))
+        return out
+
+
+class FailedAttempts:
+    """Wrong tokens per client, slowed per attempt (module docstring, "Failed attempts"); any thread.
+
+    Args:
+        free: wrong tokens within `window_s` answered at once.
+        window_s: how long a wrong token counts, s.
+        base_delay_s, max_delay_s: the delay of the first wrong token beyond `free`, doubling up to the cap, s.
+        max_delayed: delayed answers pending per client before further ones are refused at once.
+    """
+
+    def __init__(self, free: int = FREE_FAILURES, window_s: float = FAILURE_WINDOW_S, base_delay_s: float = BASE_DELAY_S,
+                 max_delay_s: float = MAX_DELAY_S, max_delayed: int = MAX_DELAYED) -> None:
+        self.free, self.window_s = free, window_s
+        self.base_delay_s, self.max_delay_s, self.max_delayed = base_delay_s, max_delay_s, max_delayed
         self._seen: dict[str, deque[float]] = {}
+        self._held: dict[str, int] = {}
         self._lock = threading.Lock()
 
-    def blocked(self, client: str) -> bool:
-        """True while `client` has used up its failures for this second."""
+    def recent(self, client: str) -> int:
+        """The client's wrong tokens within the window."""
+        with self._lock:
+            return self._recent(client, time.monotonic())
+
+    def _recent(self, client: str, now: float) -> int:
+        seen = self._seen.get(client)
+        while seen and now - seen[0] > self.window_s:
+            seen.popleft()
+        return len(seen) if seen else 0
+
+    def failed(self, client: str) -> tuple[int, float]:
+        """Count a wrong token of `client`: (its wrong tokens within the window, this one included;
+        the delay its answer gets, s — 0 within the free ones)."""
         now = time.monotonic()
         with self._lock:
-            recent = self._seen.get(client)
-            while recent and now - recent[0] > 1.0:
-                recent.popleft()
-            return bool(recent) and len(recent) >= self.per_s  # type: ignore[arg-type]
-
-    def failed(self, client: str) -> None:
-        with self._lock:
-            self._seen.setdefault(client, deque(maxlen=64)).append(time.monotonic())
+            self._seen.setdefault(client, deque(maxlen=64)).append(now)
             if len(self._seen) > 4096:  # a bound on memory, whatever the clients do
                 self._seen.pop(next(iter(self._seen)))
+            recent = self._recent(client, now)
+        beyond = recent - self.free
+        return recent, 0.0 if beyond <= 0 else min(self.max_delay_s, self.base_delay_s * 2.0 ** min(beyond - 1, 32))
+
+    def hold(self, client: str) -> bool:
+        """Take one of the client's `max_delayed` delayed-answer slots; False when none is free."""
+        with self._lock:
+            held = self._held.get(client, 0)
+            if held >= self.max_delayed:
+                return False
+            self._held[client] = held + 1
+            return True
+
+    def release(self, client: str) -> None:
+        """Give back a slot taken by `hold` (the delayed answer was sent, or its connection closed)."""
+        with self._lock:
+            held = self._held.get(client, 0) - 1
+            if held > 0:
+                self._held[client] = held
+            else:
+                self._held.pop(client, None)
+
+    def refusal(self, client: str, token_sent: bool, may_delay: bool = True) -> TokenRefusal:
+        """How to refuse `client`'s write whose token did not match (call only then: the right token
+        is never counted nor delayed). No token: 401 at once, not counted. A wrong one: counted;
+        401 at once within the free ones, else 429 after the delay (`may_delay` False: 429 at once)."""
+        if not token_sent:
+            return TokenRefusal(401, TOKEN_REQUIRED_DETAIL)
+        recent, delay = self.failed(client)
+        if delay <= 0.0:
+            return TokenRefusal(401, TOKEN_REQUIRED_DETAIL, recent=recent)
+        text = (f"too many wrong tokens from this client ({recent} in the last {self.window_s:g} s): each further one "
+                "is answered late; a write with the right token is never delayed")
+        if may_delay and self.hold(client):
+            return TokenRefusal(429, f"{text} (this one after {delay:g} s)", delay_s=delay, held=True, recent=recent)
+        return TokenRefusal(429, f"{text} (this one at once: {self.max_delayed} delayed answers are pending)", recent=recent)
+
+
+def weak_token(token: str | None) -> bool:
+    """True for a configured token short enough to be guessed (see "Failed attempts")."""
+    return bool(token) and len(token or "") < MIN_TOKEN_CHARS
 
 
 def _split_host(value: str) -> tuple[str, int | None]:

@@ -7,6 +7,7 @@ plain `def` dependency in its thread pool (one thread hand-off per dependency pe
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
@@ -86,21 +87,21 @@ async def require_write_token(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
-    """401 unless the request may write (see server.api.auth); 429 for a client whose failures
-    this second are used up (a token cannot be guessed at the speed of the network)."""
+    """Pass a request that may write (see server.api.auth): the right token always, at once. Else
+    401 — or, for a client's run of wrong tokens, 429 after a delay (`FailedAttempts.refusal`):
+    guessing is slowed per attempt, and the right token is never locked out by earlier failures."""
     token = credentials.credentials if credentials is not None else None
+    if token_ok(settings, token):  # first: nothing a client did before can refuse the right token
+        return
     client = request.client.host if request.client else "?"
     failures: FailedAttempts = request.app.state.failed_tokens
-    if failures.blocked(client):
-        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, "too many failed token attempts; slow down",
-                            headers={"Retry-After": "1"})
-    if not token_ok(settings, token):
-        failures.failed(client)
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "a valid bearer token is required for writes",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+    refusal = failures.refusal(client, token_sent=token is not None)
+    if refusal.held:
+        try:
+            await asyncio.sleep(refusal.delay_s)  # only this request waits: the event loop serves the others
+        finally:
+            failures.release(client)
+    raise HTTPException(refusal.status, refusal.detail, headers=refusal.headers())
 
 
 WriteAuth = Depends(require_write_token)

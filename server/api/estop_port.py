@@ -11,8 +11,10 @@ same e-stop, through the server).
 
 The rules are the REST app's (server/api/auth.py): the Host must name this server (DNS
 rebinding); a browser's Origin (or, without one, its Referer) must be the REST server's own
-origin — the dashboard's page — or a configured one; the bearer token when writes need one,
-a client's failures beyond 3 a second answered 429. CORS is opened to exactly those origins,
+origin — the dashboard's page — or a configured one; the bearer token when writes need one
+(the e-stop too: server/api/auth.py says why), the right token always served and a client's run
+of wrong ones slowed per attempt (`FailedAttempts`: 401, then 429 answered late, while the port
+goes on serving every other connection). CORS is opened to exactly those origins,
 so the dashboard's page may call it (with a preflight for its Authorization header) and no
 other page can. Every e-stop it passes on is an audit event "write" (route "POST /api/estop
 (e-stop port)", the client, whether a token was sent, the Origin, the cause), recorded by the
@@ -31,8 +33,13 @@ runs at SCHED_FIFO just below the loop. It ends with its wire (its loop process 
 loop process gets a port process of its own, on the same listening socket), with its parent,
 or on SIGTERM.
 
-`EstopPort` is the server's side: it binds the port once and starts a port process for each
-loop process (`LoopClient(estop_port=...)`).
+`EstopPort` is the server's side: it binds the port once and keeps the listening socket, so the
+port's number and URL never change. `LoopClient(estop_port=...)` starts a port process for each
+loop process and supervises it: one that dies while its loop lives (killed, crashed) is an event
+"estop_port_died" with its cause and is replaced at once, on the same listening socket and the
+same wire (the server keeps its own end of the wire open for that). Connections made meanwhile
+wait in the listening socket's queue and are served by the new process; the one the dead process
+held is lost (the dashboard reads the port from GET /api/status again, then falls back to REST).
 """
 
 from __future__ import annotations
@@ -119,15 +126,20 @@ class _Client:
     last_active: float = field(default_factory=time.monotonic)
     request: h11.Request | None = None
     body: bytearray = field(default_factory=bytearray)
+    held: tuple[float, "_Answer"] | None = None
+    """A wrong token's delayed answer and when it is due (CLOCK_MONOTONIC s): meanwhile nothing
+    more is read from this connection, and every other connection is served as usual."""
 
 
 @dataclass(frozen=True)
 class _Answer:
-    """A response decided while handling a request (status, JSON document, extra headers)."""
+    """A response decided while handling a request (status, JSON document, extra headers); a
+    wrong token's is sent `delay_s` late (its client's delayed-answer slot released then)."""
 
     status: int
     doc: dict[str, Any]
     headers: list[tuple[str, str]] = field(default_factory=list)
+    delay_s: float = 0.0
 
 
 class PortServer:
@@ -138,13 +150,20 @@ class PortServer:
         listener.setblocking(False)
         self.clients: dict[socket.socket, _Client] = {}
         self.failures = FailedAttempts()
-        self._next_id = 1
+        # A port process may replace one that was killed, on the same wire: start the ids
+        # elsewhere, so that an answer the loop sent to the dead one is never taken for ours.
+        self._next_id = int.from_bytes(os.urandom(4), "little")
         self.stop: str | None = None
+        self._drain_wire()
 
     def serve(self) -> str:
         """Until the wire closes, the parent goes or SIGTERM; the reason."""
         while self.stop is None:
-            ready, _, _ = select.select([self.listener, self.wire, *self.clients], [], [], PARENT_CHECK_S)
+            now = time.monotonic()
+            due = [c.held[0] for c in self.clients.values() if c.held is not None]
+            timeout = min([PARENT_CHECK_S, *(max(0.0, t - now) for t in due)])
+            reading = [sock for sock, c in self.clients.items() if c.held is None]
+            ready, _, _ = select.select([self.listener, self.wire, *reading], [], [], timeout)
             if os.getppid() != self.rules.parent_pid:
                 return "the server is gone"
             for sock in ready:
@@ -154,12 +173,28 @@ class PortServer:
                     self._accept()
                 elif sock in self.clients:
                     self._receive(self.clients[sock])
+            self._send_due()
             now = time.monotonic()
-            for client in [c for c in self.clients.values() if now - c.last_active > IDLE_S]:
+            for client in [c for c in self.clients.values() if c.held is None and now - c.last_active > IDLE_S]:
                 self._close(client)
         for client in list(self.clients.values()):
             self._close(client)
         return self.stop
+
+    def _drain_wire(self) -> None:
+        """Drop the answers waiting on the wire at start (to a port process this one replaces)."""
+        while self.stop is None and select.select([self.wire], [], [], 0)[0]:
+            self._stray_answer()
+
+    def _send_due(self) -> None:
+        """Send the delayed answers that are due, then go on with what their clients sent since."""
+        now = time.monotonic()
+        for client in [c for c in self.clients.values() if c.held is not None and c.held[0] <= now]:
+            assert client.held is not None
+            answer, client.held = client.held[1], None
+            self.failures.release(client.address)
+            if self._answered(client, answer):
+                self._process(client)
 
     # --- connections -------------------------------------------------------------------------
 
@@ -177,6 +212,9 @@ class PortServer:
 
     def _close(self, client: _Client) -> None:
         self.clients.pop(client.sock, None)
+        if client.held is not None:  # its delayed answer will not be sent: the slot is free again
+            client.held = None
+            self.failures.release(client.address)
         try:
             client.sock.close()
         except OSError:
@@ -191,7 +229,16 @@ class PortServer:
         client.last_active = time.monotonic()
         try:
             client.conn.receive_data(data)
-            while client.sock in self.clients:
+        except h11.RemoteProtocolError as exc:
+            self._bad_request(client, exc)
+            return
+        self._process(client)
+
+    def _process(self, client: _Client) -> None:
+        """Handle the requests h11 has parsed from what `client` sent, until it needs more data
+        (or an answer is delayed: the rest waits, parsed or not, until it is sent)."""
+        try:
+            while client.sock in self.clients and client.held is None:
                 event = client.conn.next_event()
                 if event is h11.NEED_DATA or event is h11.PAUSED:
                     return
@@ -203,18 +250,37 @@ class PortServer:
                         self._respond(client, _Answer(413, {"detail": f"body over {MAX_BODY_BYTES} bytes"}), close=True)
                         return
                 elif isinstance(event, h11.EndOfMessage):
-                    self._respond(client, self._handle(client))
-                    if client.conn.our_state is h11.MUST_CLOSE or client.conn.their_state is h11.MUST_CLOSE:
-                        self._close(client)
+                    answer = self._handle(client)
+                    if answer.delay_s > 0.0:
+                        client.held = (time.monotonic() + answer.delay_s, answer)
                         return
-                    client.conn.start_next_cycle()
+                    if not self._answered(client, answer):
+                        return
                 elif isinstance(event, h11.ConnectionClosed):
                     self._close(client)
                     return
         except h11.RemoteProtocolError as exc:
-            if client.conn.our_state in (h11.IDLE, h11.SEND_RESPONSE):
-                self._respond(client, _Answer(400, {"detail": f"bad HTTP request: {exc}"}), close=True)
+            self._bad_request(client, exc)
+
+    def _answered(self, client: _Client, answer: _Answer) -> bool:
+        """Send `answer` and ready the connection for its next request; False when it was closed."""
+        self._respond(client, answer)
+        if client.sock not in self.clients:
+            return False
+        if client.conn.our_state is h11.MUST_CLOSE or client.conn.their_state is h11.MUST_CLOSE:
             self._close(client)
+            return False
+        try:
+            client.conn.start_next_cycle()
+        except h11.LocalProtocolError:  # the client had not finished its request: nothing more to serve
+            self._close(client)
+            return False
+        return True
+
+    def _bad_request(self, client: _Client, exc: Exception) -> None:
+        if client.conn.our_state in (h11.IDLE, h11.SEND_RESPONSE):
+            self._respond(client, _Answer(400, {"detail": f"bad HTTP request: {exc}"}), close=True)
+        self._close(client)
 
     def _respond(self, client: _Client, answer: _Answer, close: bool = False) -> None:
         body = json.dumps(answer.doc).encode() if answer.status != 204 else b""
@@ -262,13 +328,13 @@ class PortServer:
         if refusal is not None:
             return _Answer(403, {"detail": refusal})
         if self.rules.token_required:
-            if self.failures.blocked(client.address):
-                return _Answer(429, {"detail": "too many failed token attempts; slow down"}, [("retry-after", "1"), *cors])
             scheme, _, token = headers.get("authorization", "").partition(" ")
-            if not token_matches(self.rules.token, token.strip() if scheme.lower() == "bearer" else None):
-                self.failures.failed(client.address)
-                return _Answer(401, {"detail": "a valid bearer token is required for writes"},
-                               [("www-authenticate", "Bearer"), *cors])
+            presented = token.strip() if scheme.lower() == "bearer" and token.strip() else None
+            # the right token first: a client's earlier wrong ones never refuse it (auth.FailedAttempts)
+            if not token_matches(self.rules.token, presented):
+                refusal = self.failures.refusal(client.address, token_sent=presented is not None)
+                return _Answer(refusal.status, {"detail": refusal.detail},
+                               [(k.lower(), v) for k, v in refusal.headers().items()] + cors, delay_s=refusal.delay_s)
         try:
             cause = _cause(bytes(client.body))
         except ValueError as exc:
@@ -370,7 +436,9 @@ class EstopPort:
         """Answer 503 to every connection made while no port process ran (before the first loop
         process, or between a loop process's end and the next): there was no loop to stop, and
         an e-stop applied now would come after whatever the operator did since (a reset, say).
-        Called before each port process starts; returns how many were refused."""
+        Called before the port process of each new loop process starts — not when one replaces a
+        port process that died while its loop ran: those requests are served, the loop never
+        stopped; returns how many were refused."""
         refused = 0
         while select.select([self.listener], [], [], 0)[0]:
             try:

@@ -1,11 +1,15 @@
 """Start and stop, with the FastAPI app: the loop process, the telemetry pump, the experiment
 engine, the capture service and the live view.
 
-Start-up: the stability guard's worker process, the loop process (`LoopClient.start`: its backend opens there; a backend that
-cannot open fails the start-up with the reason), the pump that reads its telemetry ring,
+Start-up: the stability guard's worker process, the e-stop port's listening socket (bound here,
+once: its number and URL never change), the loop process (`LoopClient.start`: its backend opens
+there; a backend that cannot open fails the start-up with the reason) with its e-stop port
+process (the loop client replaces one that dies), the pump that reads its telemetry ring,
 the experiment engine and the always-on capture, then the view. Shutdown runs in reverse:
 view, experiments (a running one restores the configuration through the loop), capture,
-pump, loop (torque ramped to zero, backend closed, process ended, shared memory freed), guard.
+pump, loop (torque ramped to zero, backend closed, process ended, shared memory freed; its port
+process ends with it), the e-stop port's socket, guard. A dead guard worker is an event in the
+loop client's log (`StabilityGuard.on_event`), as a dead loop or port process is.
 """
 
 from __future__ import annotations
@@ -112,6 +116,22 @@ def bind_estop_port(settings: Settings) -> EstopPort | None:
         return None
 
 
+def view_token_check(settings: Settings, failures: FailedAttempts) -> Callable[[str | None, str], str | None]:
+    """The live view's Unlock check (web.controls.TokenCheck): None when `token` may write, else why not."""
+
+    def token_check(token: str | None, who: str) -> str | None:
+        if token_ok(settings, token):  # first: earlier wrong tokens never lock out the right one
+            return None
+        if token is None:
+            return "locked: enter the token and press Unlock"
+        # counted like the REST app's (FailedAttempts); answered at once, not delayed: viser runs
+        # every client's callbacks on one small thread pool, which a sleeping check would tie up
+        refusal = failures.refusal(who, token_sent=True, may_delay=False)
+        return "wrong token: writes stay locked" if refusal.status == 401 else "too many wrong tokens: writes stay locked; wait"
+
+    return token_check
+
+
 def _view(loop: LoopClient, settings: Settings, failures: FailedAttempts) -> Any | None:
     """The live view on settings.viser_port (None when disabled or when it cannot start)."""
     if not settings.viser_port:
@@ -126,19 +146,9 @@ def _view(loop: LoopClient, settings: Settings, failures: FailedAttempts) -> Any
             reason = policy.browser_refusal(headers.get("origin"), headers.get("referer"))
         return reason
 
-    def token_check(token: str | None, who: str) -> str | None:
-        if failures.blocked(who):
-            return "too many failed attempts: wait a second"
-        if token_ok(settings, token):
-            return None
-        if token is not None:
-            failures.failed(who)
-            return "wrong token: writes stay locked"
-        return "locked: enter the token and press Unlock"
-
     try:
         return start_view(loop, host=settings.host, port=settings.viser_port, choices=choices,
-                          token_required=writes_require_token(settings), token_check=token_check,
+                          token_required=writes_require_token(settings), token_check=view_token_check(settings, failures),
                           access_check=access_check)
     except Exception:  # noqa: BLE001 - the loop must run even if the view cannot start
         log.exception("live view failed to start; continuing without it")
@@ -165,6 +175,7 @@ def make_lifespan(settings: Settings) -> Callable[[FastAPI], Any]:
         estop_port = bind_estop_port(settings)
         try:
             loop = build_loop(settings, stability, estop_port)
+            stability.on_event = loop.events.add  # a dead guard worker is an event, as the loop's death is
             if settings.gc_freeze:
                 # The start-up heap lives as long as the server: out of the collector's generations, so a
                 # full collection walks only what was allocated since (one held the server 110 ms). Done

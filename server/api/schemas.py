@@ -12,7 +12,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.limiter import SAFE_RAMP_MAX_S, TORQUE_LIMIT_CEILING_NM
 from controller.assist import (
+    BICYCLE_DAMPING_RANGE_NMS_PER_RAD,
     BICYCLE_GAIN_RANGE,
+    BICYCLE_LOW_HZ_RANGE,
     FRICTION_COMPENSATION_RANGE_NM,
     HANDOVER_HYSTERESIS_RANGE_M_S,
     HANDOVER_SPEED_RANGE_M_S,
@@ -70,6 +72,9 @@ class ConfigOut(BaseModel):
     handover_speed_m_s: float = Field(description="v_on: above it the bicycle law takes over, m/s.")
     handover_hysteresis_m_s: float = Field(description="v_on − v_off: below v_off the standstill law takes over, m/s.")
     handover_time_s: float = Field(description="How long the blend from one law to the other takes, s.")
+    bicycle_damping_nms_per_rad: float = Field(description="B_b: steering damping the bicycle law adds, N·m·s/rad.")
+    bicycle_low_gain: float = Field(description="K_lf: the bicycle law's further gain on the estimated rider torque below bicycle_low_hz.")
+    bicycle_low_hz: float = Field(description="f_lf: the corner of that first-order low-pass, Hz.")
     stable: bool | None = Field(description="The guard's verdict: stable on the free handlebar and everywhere in the bike's envelope.")
     forced_unstable: bool = Field(description="An unstable configuration was applied with force.")
 
@@ -102,6 +107,12 @@ class TuningFields(_Strict):
                                            allow_inf_nan=False, description="v_on − v_off, m/s (below v_on).")
     handover_time_s: float = Field(None, ge=HANDOVER_TIME_RANGE_S[0], le=HANDOVER_TIME_RANGE_S[1], allow_inf_nan=False,
                                    description="Duration of the blend between the laws, s.")
+    bicycle_damping_nms_per_rad: float = Field(None, ge=BICYCLE_DAMPING_RANGE_NMS_PER_RAD[0], le=BICYCLE_DAMPING_RANGE_NMS_PER_RAD[1],
+                                               allow_inf_nan=False, description="B_b: steering damping the bicycle law adds, N·m·s/rad.")
+    bicycle_low_gain: float = Field(None, ge=BICYCLE_GAIN_RANGE[0], le=BICYCLE_GAIN_RANGE[1], allow_inf_nan=False,
+                                    description="K_lf: further gain on the estimated rider torque below bicycle_low_hz.")
+    bicycle_low_hz: float = Field(None, ge=BICYCLE_LOW_HZ_RANGE[0], le=BICYCLE_LOW_HZ_RANGE[1], allow_inf_nan=False,
+                                  description="f_lf: corner of the first-order low-pass of K_lf, Hz.")
 
     def values(self) -> dict[str, float]:
         """The fields actually sent."""
@@ -206,7 +217,7 @@ class SafetyOut(BaseModel):
 
 class EventOut(BaseModel):
     t: float = Field(description="Wall-clock time, s since the epoch.")
-    kind: str = Field(description="safe_state_entered, safe_state_cause, safe_state_reset, sensor_gap, config_changed, config_forced, sim_changed, loop_started, loop_died, loop_restarted, …")
+    kind: str = Field(description="safe_state_entered, safe_state_cause, safe_state_reset, sensor_gap, config_changed, config_forced, sim_changed, loop_started, loop_died, loop_restarted, estop_port_started, estop_port_died, guard_worker_died, write (an accepted write: the audit), …")
     cause: str
     detail: str
     sample_t_s: float | None = Field(None, description="Backend time of the sample, s.")
@@ -311,6 +322,9 @@ class RobustnessOut(BaseModel):
     grid: list[dict[str, Any]] | None
     envelope: dict[str, Any]
     search: Literal["full", "guard"]
+    rolling: dict[str, Any] = Field(description="The law over the rolling envelope (controller.rolling_robustness: speed, load, "
+                                    "arms, the load estimate's error, delay): stable_everywhere, the worst point and its margin "
+                                    "(1/s, ≤ 0 passes), the grid. Part of the guard's verdict for the bicycle law; reported for the others.")
 
 
 class PoleOut(BaseModel):

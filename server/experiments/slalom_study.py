@@ -54,11 +54,12 @@ def removed(unloaded: SlalomResult, loaded: SlalomResult, law: SlalomResult) -> 
     return (loaded.rider_torque_rms_nm - law.rider_torque_rms_nm) / extra
 
 
-def study_row(speed_m_s: float, mass_kg: float) -> dict[str, Any]:
-    """The four bikes at one speed and load, and the two laws' shares removed and roll ratios."""
+def study_row(speed_m_s: float, mass_kg: float, **bicycle_law: float) -> dict[str, Any]:
+    """The four bikes at one speed and load (the bicycle law with `bicycle_law`'s fields), and the two
+    laws' shares removed and roll ratios."""
     unloaded = slalom(0.0, speed_m_s, "off")
     loaded = slalom(mass_kg, speed_m_s, "off")
-    bicycle = slalom(mass_kg, speed_m_s, "bicycle", torque_sensor=False)
+    bicycle = slalom(mass_kg, speed_m_s, "bicycle", torque_sensor=False, **bicycle_law)
     sensor = slalom(mass_kg, speed_m_s, "proportional", proportional_gain=1.0)
     worse_roll = max(unloaded.roll_rms_deg, loaded.roll_rms_deg)
     return {"speed_m_s": speed_m_s, "mass_kg": mass_kg, "unloaded": unloaded, "loaded": loaded, "bicycle": bicycle,
@@ -83,8 +84,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--speeds", type=float, nargs="+", default=[2.0, 3.0, 4.0, 5.0, 6.0])
     ap.add_argument("--loads", type=float, nargs="+", default=[5.0, 10.0, 15.0])
+    ap.add_argument("--law", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a bicycle-law field for the sensorless row, e.g. bicycle_low_gain=2 (repeatable)")
     args = ap.parse_args()
-    rows = [study_row(v, m) for v in args.speeds for m in args.loads]
+    law = {k: float(v) for k, v in (item.split("=", 1) for item in args.law)}
+    rows = [study_row(v, m, **law) for v in args.speeds for m in args.loads]
     print(markdown(rows))
 
 

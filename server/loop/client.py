@@ -13,10 +13,24 @@ Threads of the client (none of them in the loop process):
     loop-supervisor   every 10 ms: a heartbeat to the loop, new loop events into the log
     loop-notify       delivers notifications to subscribers (config, sim, event)
 
+    loop-estop-late   writes the e-stops that found the command channel full (below)
+    estop-port-watch  one per e-stop port process: waits for its end, replaces it if the loop lives
+
 Failure semantics: the loop process dies → within one read of the pipe (and at the latest
 the supervisor's next poll) `alive` turns False, an event "loop_died" records how, /healthz
 turns 503, and requests are refused (`LoopUnavailable`). Only `reset()` starts a new loop
-process, latched in the safe state (cause "startup"); a second reset leaves it.
+process, latched in the safe state (cause "startup"); a second reset leaves it. The e-stop port
+process dies while its loop lives → an event "estop_port_died" records how, and a new one is
+started at once on the same listening socket and wire (server/api/estop_port.py).
+
+No sender ever blocks on a loop that does not read its commands (stalled, stopped): a message
+is written only while the channel has room (`_write`; pickled before the lock, so the lock is
+held for the write alone). A heartbeat is then skipped, a change refused (`LoopUnavailable`,
+nothing changed), and an e-stop queued for `loop-estop-late`, which writes it as soon as the
+loop reads again; nothing overtakes it meanwhile. So an e-stop on the event loop
+(`estop_async`) never waits for a full channel, nor more than ESTOP_LOCK_WAIT_S for the lock:
+before, the heartbeat thread blocked in a write to a loop stalled for ≈ 3 s (the channel
+full) holding the lock, and an e-stop then blocked the server's event loop, /healthz included.
 """
 
 from __future__ import annotations
@@ -26,7 +40,7 @@ import itertools
 import logging
 import os
 import queue
-import signal
+import select
 import socket
 import subprocess
 import sys
@@ -37,6 +51,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from concurrent.futures import Future
 from multiprocessing.connection import Connection
+from multiprocessing.reduction import ForkingPickler
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
@@ -56,6 +71,7 @@ from server.loop.process import LoopSpec
 from server.loop.scheduling import set_realtime
 from server.loop.shm import LoopShm, ShmLayout
 from server.plain import plain
+from server.worker_exit import exit_how
 
 log = logging.getLogger("powersteer.loop")
 
@@ -80,6 +96,16 @@ STALL_S = 0.25
 """The loop counts as stalled when no tick finished for this long, s (GET /healthz). Well above
 the machine's stalls of the whole process (≤ 70 ms seen), and short enough that a dead loop is
 reported even before the kernel has torn its process down (that can take tens of ms)."""
+ESTOP_LOCK_WAIT_S = 0.001
+"""The longest an e-stop waits for the command channel's lock before loop-estop-late takes it, s
+(others hold it for one write of a message that fits: microseconds)."""
+ESTOP_PORT_QUICK_DEATH_S = 2.0
+"""A port process that dies sooner than this after its start counts as a quick death."""
+ESTOP_PORT_QUICK_DEATHS_FREE = 2
+"""Quick deaths in a row replaced at once; each further one after a back-off doubling from 0.25 s
+(a crash at start-up must not become a loop of process starts)."""
+ESTOP_PORT_MAX_BACKOFF_S = 5.0
+"""The longest back-off before replacing a port process that keeps dying at start-up, s."""
 PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 """The source tree the loop process imports from (the server's own)."""
 
@@ -119,6 +145,12 @@ def _wait_or_kill(process: subprocess.Popen[bytes], timeout_s: float) -> None:
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait(2.0)
+
+
+def _has_room(conn: Connection) -> bool:
+    """The command channel takes a message now without blocking: writable (for a Unix socket, at
+    most a quarter of its send buffer in use: room for any command, the largest being a few kB)."""
+    return bool(select.select([], [conn.fileno()], [], 0)[1])
 
 
 @dataclass(frozen=True)
@@ -207,6 +239,18 @@ class LoopClient:
         self._process: subprocess.Popen[bytes] | None = None
         self._estop_port = estop_port
         self._estop_process: subprocess.Popen[bytes] | None = None
+        self._estop_wire: socket.socket | None = None
+        """The server's copy of the port's end of the current loop's e-stop wire: kept open, so a
+        port process that dies can be replaced on the same wire (the loop keeps its end)."""
+        self._estop_lock = threading.Lock()  # the port process and its wire: replaced vs reaped
+        self.estop_port_restarts = 0
+        self._estop_exit: dict[str, Any] | None = None
+        self._estop_quick_deaths = 0
+        self._estop_instance = 0
+        """The loop process (its instance) the current port process and wire belong to."""
+        self._late_estops: deque[Any] = deque()
+        """Pickled e-stops that found the command channel full (written by loop-estop-late)."""
+        self._late_wake = threading.Event()
         self._conn: Connection | None = None
         self._send_lock = threading.Lock()
         self._pending: dict[int, Future[m.Ack]] = {}
@@ -235,7 +279,8 @@ class LoopClient:
     def start(self) -> None:
         """Start the loop process (and the client's threads); raises RuntimeError if it cannot start."""
         self._stop_threads.clear()
-        for name, target in (("loop-notify", self._notify_loop), ("loop-supervisor", self._supervise)):
+        for name, target in (("loop-notify", self._notify_loop), ("loop-supervisor", self._supervise),
+                             ("loop-estop-late", self._write_late_estops)):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -279,31 +324,94 @@ class LoopClient:
                 wire_loop.close()
         try:
             self._handshake(process, ours, spec)
-            if wire_port is not None:
-                self._start_estop_port(wire_port)
-        finally:
+        except BaseException:
             if wire_port is not None:
                 wire_port.close()
+            raise
+        if wire_port is not None:
+            with self._estop_lock:
+                self._estop_wire, self._estop_instance = wire_port, self._instance
+                self._start_estop_port(refuse_waiting=True)
 
-    def _start_estop_port(self, wire_port: socket.socket) -> None:
-        """The e-stop port process of this loop process (it ends with the loop's end of the wire)."""
-        refused = self._estop_port.refuse_waiting()
-        if refused:
-            self.events.add("estop_port_refused", "process", f"{refused} e-stop request(s) made while no loop process ran "
-                            "were answered 503 (not applied: they would come after what happened since)")
-        argv, fds, stdin = self._estop_port.command(wire_port.fileno())
+    def _start_estop_port(self, refuse_waiting: bool, replacing: str = "") -> None:
+        """A port process on the current wire (it ends with the loop's end of it), watched by a
+        thread of its own. Called with `_estop_lock` held."""
+        assert self._estop_port is not None and self._estop_wire is not None
+        if refuse_waiting:  # a new loop process: what queued while none ran must not be applied now
+            refused = self._estop_port.refuse_waiting()
+            if refused:
+                self.events.add("estop_port_refused", "process", f"{refused} e-stop request(s) made while no loop process ran "
+                                "were answered 503 (not applied: they would come after what happened since)")
+        argv, fds, stdin = self._estop_port.command(self._estop_wire.fileno())
         process = subprocess.Popen(argv, pass_fds=fds, stdin=subprocess.PIPE, cwd=PROJECT_ROOT, env=_child_env())
         assert process.stdin is not None
         process.stdin.write(stdin)
         process.stdin.close()
         self._estop_process = process
-        self.events.add("estop_port_started", "process", f"e-stop port process {process.pid} on {self._estop_port.url}")
+        watch = threading.Thread(target=self._watch_estop_port, args=(process, time.monotonic()),
+                                 name="estop-port-watch", daemon=True)
+        watch.start()
+        self._threads = [t for t in self._threads if t.is_alive()] + [watch]
+        self.events.add("estop_port_started", "process",
+                        f"e-stop port process {process.pid} on {self._estop_port.url}{replacing}")
 
-    def _reap_estop_port(self, timeout_s: float = 2.0) -> None:
-        """The port process ends with its wire; wait for it (kill it if it lingers)."""
-        process, self._estop_process = self._estop_process, None
+    def _watch_estop_port(self, process: subprocess.Popen[bytes], started_mono: float) -> None:
+        """Wait for the port process's end; if its loop process still runs, record the death with
+        its cause (the event log: the status, the dashboard, a run's recording) and replace it."""
+        code = process.wait()
+        lived_s = time.monotonic() - started_mono
+        with self._estop_lock:
+            if process is not self._estop_process or self._stopping or not self._loop_runs():
+                return  # reaped with its loop (it ends with its wire), or the server stops
+            self._estop_process = None
+            how = exit_how(code)
+            self._estop_exit = {"exit_code": code, "how": how, "pid": process.pid, "t": time.time()}
+            self._estop_quick_deaths = self._estop_quick_deaths + 1 if lived_s < ESTOP_PORT_QUICK_DEATH_S else 0
+            quick = self._estop_quick_deaths - ESTOP_PORT_QUICK_DEATHS_FREE
+            backoff = min(ESTOP_PORT_MAX_BACKOFF_S, 0.25 * 2.0 ** (quick - 1)) if quick > 0 else 0.0
+            self.events.add("estop_port_died", "estop_port_process",
+                            f"e-stop port process {process.pid} ended ({how}) after {lived_s:.1f} s while loop process "
+                            f"{self.pid} ran; a new one takes {self._estop_port.url if self._estop_port else '?'}"
+                            + (f" in {backoff:g} s ({self._estop_quick_deaths} in a row died soon after their start)"
+                               if backoff else ""))
+        if backoff and self._stop_threads.wait(backoff):
+            return
+        with self._estop_lock:
+            if self._estop_process is not None or self._estop_wire is None or self._stopping or not self._loop_runs():
+                return
+            self.estop_port_restarts += 1
+            try:
+                self._start_estop_port(refuse_waiting=False,
+                                       replacing=f" (restart {self.estop_port_restarts}, replacing {process.pid})")
+            except OSError as exc:  # cannot start a process now: said, and e-stops go through the REST route
+                self.events.add("estop_port_failed", "estop_port_process", f"a new e-stop port process could not start: {exc}")
+
+    def _loop_runs(self) -> bool:
+        """The loop process runs and has not closed its end of the e-stop wire (it is not ending)."""
+        process, wire = self._process, self._estop_wire
+        if not self._alive or process is None or process.poll() is not None:
+            return False
+        if wire is None:
+            return True
+        try:  # end-of-file on the server's copy of the port's end: the loop's end is closed
+            return wire.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+        except (BlockingIOError, InterruptedError):
+            return True  # nothing waiting: the loop's end is open
+        except OSError:
+            return False
+
+    def _reap_estop_port(self, timeout_s: float = 2.0, instance: int | None = None) -> None:
+        """The port process ends with its wire; wait for it (kill it if it lingers), close the wire.
+        With `instance`: only if they belong to that loop process (not to one started since)."""
+        with self._estop_lock:
+            if instance is not None and instance != self._estop_instance:
+                return
+            process, self._estop_process = self._estop_process, None
+            wire, self._estop_wire = self._estop_wire, None
         if process is not None:
             _wait_or_kill(process, timeout_s)
+        if wire is not None:
+            wire.close()
 
     def _handshake(self, process: subprocess.Popen[bytes], ours: socket.socket, spec: LoopSpec) -> None:
         parent_conn = Connection(ours.detach())
@@ -322,12 +430,14 @@ class LoopClient:
             raise RuntimeError(f"the loop process could not open the backend: {first.error}")
         assert isinstance(first, m.Ready)
         self._ready, self._exit = first, None
-        self._process, self._conn = process, parent_conn
+        with self._send_lock:
+            self._late_estops.clear()  # e-stops meant for a loop process that ended (their futures failed then)
+            self._process, self._conn = process, parent_conn
         self._sim_config = first.sim_config
         self._sim_snap = plain(first.sim_config) if first.sim_config is not None else None
         self._alive = True
         self._last_client_heartbeat = time.monotonic()
-        acks = threading.Thread(target=self._read_acks, args=(parent_conn, process), name="loop-acks", daemon=True)
+        acks = threading.Thread(target=self._read_acks, args=(parent_conn, process, spec.instance), name="loop-acks", daemon=True)
         acks.start()
         self._threads.append(acks)
         self.events.add("loop_started", "process", f"loop process {first.pid} (instance {first.instance}) on backend "
@@ -341,9 +451,7 @@ class LoopClient:
         process, conn = self._process, self._conn
         if process is not None and process.poll() is None:
             try:
-                with self._send_lock:
-                    assert conn is not None
-                    conn.send(m.Stop())
+                self._write(ForkingPickler.dumps(m.Stop()))  # not written (a loop not reading): killed after timeout_s
             except (OSError, ValueError):
                 pass
             _wait_or_kill(process, timeout_s)
@@ -376,7 +484,7 @@ class LoopClient:
     def pid(self) -> int | None:
         return self._ready.pid if self._ready is not None else None
 
-    def _read_acks(self, conn: Any, process: Any) -> None:
+    def _read_acks(self, conn: Any, process: Any, instance: int) -> None:
         while True:
             try:
                 ack = conn.recv()
@@ -387,9 +495,9 @@ class LoopClient:
                 if fut is not None:
                     fut.set_result(ack)
         if process is self._process:
-            self._on_death(process)
+            self._on_death(process, instance)
 
-    def _on_death(self, process: subprocess.Popen[bytes]) -> None:
+    def _on_death(self, process: subprocess.Popen[bytes], instance: int) -> None:
         self._alive = False  # at once: the channel's end-of-file is the news (the exit code can wait)
         try:
             code: int | None = process.wait(1.0)
@@ -397,16 +505,19 @@ class LoopClient:
             process.kill()
             code = process.wait(2.0)
         self._alive = False
+        self._late_estops.clear()
         for seq in list(self._pending):
             fut = self._pending.pop(seq, None)
             if fut is not None and not fut.done():
                 fut.set_exception(LoopUnavailable("the loop process ended before it applied the change"))
-        how = f"killed by signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
+        how = exit_how(code)
         self._exit = {"exit_code": code, "how": how, "t": time.time()}
         if not self._stopping:
             self.events.add("loop_died", "loop_process", f"loop process {process.pid} ended ({how}); the drive's "
                             "command timeout zeroes the motor; POST /api/reset starts a new loop, latched")
-        self._reap_estop_port()  # it ends with the loop's end of its wire; after the news, which must not wait
+        # it ends with the loop's end of its wire; after the news, which must not wait (and not a
+        # port process of a loop a quick reset has started since)
+        self._reap_estop_port(instance=instance)
 
     # --- supervision: heartbeat + events -----------------------------------------------------
 
@@ -424,9 +535,8 @@ class LoopClient:
             if self._alive:
                 hb = self.options.heartbeat_timeout_s
                 age = (time.monotonic() - self._last_client_heartbeat) if hb is not None else None
-                try:
-                    with self._send_lock:
-                        self._conn.send(m.Heartbeat(age))
+                try:  # skipped when the loop does not read (the channel full): never blocks this thread
+                    self._write(ForkingPickler.dumps(m.Heartbeat(age)))
                 except (OSError, ValueError, AttributeError):
                     pass  # the ack reader notices the end
             self._pump_events()
@@ -475,13 +585,55 @@ class LoopClient:
         fut: Future[m.Ack] = Future()
         self._pending[seq] = fut
         deadline = time.monotonic() + timeout_s if withdrawable else None
+        estop = isinstance(body, m.Estop)
+        data = ForkingPickler.dumps(m.Command(seq, body, deadline))  # pickled here, not under the lock
         try:
-            with self._send_lock:
-                self._conn.send(m.Command(seq, body, deadline))
+            written = self._write(data, estop=estop)
         except (OSError, ValueError) as exc:
             self._pending.pop(seq, None)
             raise LoopUnavailable(f"the loop process cannot be reached: {exc}") from None
+        if not written:
+            if estop:  # never refused: written by loop-estop-late as soon as the loop reads again
+                self._late_estops.append(data)
+                self._late_wake.set()
+            else:
+                self._pending.pop(seq, None)
+                raise LoopUnavailable("the loop process is not reading its commands (stalled?); nothing was changed")
         return fut
+
+    def _write(self, data: Any, estop: bool = False) -> bool:
+        """Write one pickled message if the channel has room now and no late e-stop waits ahead of
+        it; False otherwise. Never blocks on a loop that does not read. An e-stop (it may be on the
+        event loop) waits at most ESTOP_LOCK_WAIT_S for the lock, held by others for a write only."""
+        if not self._send_lock.acquire(timeout=ESTOP_LOCK_WAIT_S if estop else -1):
+            return False
+        try:
+            conn = self._conn
+            if conn is None or self._late_estops or not _has_room(conn):
+                return False
+            conn.send_bytes(data)
+            return True
+        finally:
+            self._send_lock.release()
+
+    def _write_late_estops(self) -> None:
+        """loop-estop-late: the e-stops `_write` could not write at once, in order, as soon as the
+        channel has room (polled: a loop that does not read wakes nobody)."""
+        while not self._stop_threads.is_set():
+            self._late_wake.clear()
+            if not self._late_estops:
+                self._late_wake.wait(0.1)
+                continue
+            try:
+                with self._send_lock:
+                    conn = self._conn
+                    while self._late_estops and conn is not None and _has_room(conn):
+                        conn.send_bytes(self._late_estops[0])
+                        self._late_estops.popleft()
+            except (OSError, ValueError):
+                self._late_estops.clear()  # the channel is gone: their futures fail with the loop's death
+            if self._late_estops:
+                self._stop_threads.wait(0.002)
 
     def _unanswered(self, body: m.Body, fut: Future[m.Ack], withdrawable: bool,
                     on_late: Callable[[m.Ack], None] | None) -> LoopUnavailable:
@@ -728,7 +880,8 @@ class LoopClient:
             return None
         process = self._estop_process
         return {"url": self._estop_port.url, "port": self._estop_port.port, "pid": process.pid if process is not None else None,
-                "alive": process is not None and process.poll() is None}
+                "alive": process is not None and process.poll() is None, "restarts": self.estop_port_restarts,
+                "last_exit": self._estop_exit}
 
     def status_snapshot(self) -> dict[str, Any]:
         """GET /api/status body."""

@@ -12,7 +12,9 @@ bounds the work queued: with `max_pending` analyses waiting, a further one is re
 `Busy` (503, nothing changed) instead of queueing behind seconds of others.
 
 A worker that dies (killed, out of memory) is replaced on the next request; the request that
-was in flight is answered `Busy`. `workers=0` computes in the calling thread (with the cache
+was in flight is answered `Busy`. The death is an event ("guard_worker_died", with how each
+worker ended) through `on_event` — the server's event log — when it is found, that is at that
+request, not at the moment of the death (nothing waits on an idle worker). `workers=0` computes in the calling thread (with the cache
 and the bound): for tools and tests that do not start a server.
 """
 
@@ -31,7 +33,7 @@ from controller.assist import AssistConfig
 from controller.robustness import DEFAULT_ENVELOPE, FULL_SEARCH, GUARD_SEARCH, Envelope, RobustReport, SearchSettings, robust_stability
 from server.errors import Busy
 from server.loop.changes import GuardVerdict, guard, refusal
-from server.worker_exit import become_background_worker
+from server.worker_exit import become_background_worker, exit_how
 
 DEFAULT_CACHE_SIZE = 256
 """Verdicts kept (a verdict is ≈ 45 kB pickled: ≈ 12 MB at most)."""
@@ -57,14 +59,20 @@ class StabilityGuard:
         cache_size: verdicts kept, least recently used dropped first.
         max_pending: analyses in flight before `Busy`.
         timeout_s: longest wait for one analysis, s (then `Busy`; the work is not withdrawn).
+        on_event: (kind, cause, detail) for the guard's own events (a worker's death); the server
+            sets it to its event log's `add` once the log exists (None: not recorded).
     """
 
     def __init__(self, workers: int = 1, cache_size: int = DEFAULT_CACHE_SIZE,
-                 max_pending: int = DEFAULT_MAX_PENDING, timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
+                 max_pending: int = DEFAULT_MAX_PENDING, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 on_event: Callable[[str, str, str], None] | None = None) -> None:
         if workers < 0 or cache_size < 0 or max_pending < 1 or timeout_s <= 0.0:
             raise ValueError("need workers ≥ 0, cache_size ≥ 0, max_pending ≥ 1, timeout_s > 0")
         self.workers = workers
         self.timeout_s = timeout_s
+        self.on_event = on_event
+        self.replaced = 0
+        """Worker pools replaced after a worker died."""
         self._cache_size = cache_size
         self._cache: OrderedDict[Hashable, Any] = OrderedDict()
         self._inflight: dict[Hashable, Future[Any]] = {}
@@ -198,7 +206,22 @@ class StabilityGuard:
             if self._pool is not broken or self._closed:
                 return
             self._pool = self._new_pool()
+            self.replaced += 1
+        # how its workers ended (the pool terminates the others once one died: SIGTERM); the pool's
+        # own thread may be reaping them right now, so give each a moment to report its code
+        ended = []
+        for pid, process in dict(getattr(broken, "_processes", None) or {}).items():
+            process.join(0.5)
+            if process.exitcode is not None:
+                ended.append(f"{pid} {exit_how(process.exitcode)}")
         broken.shutdown(wait=False, cancel_futures=True)
+        if self.on_event is not None:
+            try:
+                self.on_event("guard_worker_died", "guard_worker",
+                              f"stability guard worker process ended ({', '.join(ended) or 'how: not known'}); a new one is "
+                              f"started (replacement {self.replaced}); the change it was judging was answered 503, nothing changed")
+            except Exception:  # noqa: BLE001 - the event is a report; the guard must go on
+                pass
 
     def worker_pid(self) -> int | None:
         """The PID of a worker process, asked of the worker itself (None when computing in-process)."""

@@ -9,13 +9,14 @@ import math
 from pathlib import Path
 from typing import Any
 
+from controller.assist import AssistMode
 from tests.benchmarks.smoke import finite, finite_positive, run_smoke
 
 
 def test_controller_tick_smoke(tmp_path: Path) -> None:
     result = run_smoke("controller_tick", tmp_path)
     figures = result["figures"]
-    assert set(figures["step_us"]) == {"off", "proportional", "proportional_estimated", "dob"}
+    assert set(figures["step_us"]) == {mode.value for mode in AssistMode}
     for mode, step in figures["step_us"].items():
         assert 0 < step["p50"] <= step["p99"] <= step["p999"] <= step["max"], mode
         # the whole tick contains the step, so its median cannot be smaller

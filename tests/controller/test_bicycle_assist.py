@@ -21,6 +21,8 @@ from hwio.batch import RunSpec, Segment, run
 from server.experiments.offline import resolve
 
 BICYCLE = AssistConfig(mode=AssistMode.BICYCLE)
+FIXED_LOAD = replace(BICYCLE, estimate_load=False)
+"""For the schedule's tests on synthetic inputs: the load known, so the blend does not wait for an estimate."""
 
 
 def _slalom_spec(mass_kg: float, speed_m_s: float, torque_sensor: bool, duration_s: float = 8.0, **config: object) -> RunSpec:
@@ -60,7 +62,7 @@ def test_compiled_rows_are_the_python_loops_rows() -> None:
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(0.0, 6.0, allow_nan=False), min_size=1, max_size=60), st.floats(0.1, 3.0))
 def test_the_blend_stays_in_its_bounds_and_moves_at_most_its_rate(speeds: list[float], handover_time_s: float) -> None:
-    cfg = replace(BICYCLE, handover_time_s=handover_time_s, standstill_mode=AssistMode.OFF)
+    cfg = replace(FIXED_LOAD, handover_time_s=handover_time_s, standstill_mode=AssistMode.OFF)
     controller = AssistController(cfg)
     step = cfg.dt_s / handover_time_s
     previous = 0.0
@@ -74,7 +76,7 @@ def test_the_blend_stays_in_its_bounds_and_moves_at_most_its_rate(speeds: list[f
 
 
 def test_the_hand_over_has_hysteresis() -> None:
-    cfg = replace(BICYCLE, handover_speed_m_s=2.0, handover_hysteresis_m_s=0.5, handover_time_s=0.1)
+    cfg = replace(FIXED_LOAD, handover_speed_m_s=2.0, handover_hysteresis_m_s=0.5, handover_time_s=0.1)
     controller = AssistController(cfg)
     ticks = int(0.2 * cfg.sample_hz)  # longer than the blend takes
 
@@ -91,7 +93,7 @@ def test_the_hand_over_has_hysteresis() -> None:
 
 
 def test_missing_inputs_hand_over_to_the_standstill_law_and_the_output_stays_finite() -> None:
-    cfg = replace(BICYCLE, handover_time_s=0.1, standstill_mode=AssistMode.OFF)
+    cfg = replace(FIXED_LOAD, handover_time_s=0.1, standstill_mode=AssistMode.OFF)
     controller = AssistController(cfg)
     for _ in range(200):
         _tick(controller, 3.0)
@@ -111,7 +113,7 @@ def test_missing_inputs_hand_over_to_the_standstill_law_and_the_output_stays_fin
 def test_the_hand_over_is_bumpless() -> None:
     """Speeding up through v_on and slowing down through v_off with the bar and the bike moving: no
     step in the commanded torque beyond what the blend's rate and the laws' own motion give."""
-    controller = AssistController(BICYCLE)
+    controller = AssistController(FIXED_LOAD)
     n = 8000
     commands, blends = [], []
     for k in range(n):
@@ -127,7 +129,7 @@ def test_the_hand_over_is_bumpless() -> None:
     steps = np.abs(np.diff(commands))
     blend = np.array(blends[1:])
     handing_over = (blend > 0.0) & (blend < 1.0)
-    assert handing_over.sum() >= 2 * BICYCLE.handover_time_s * BICYCLE.sample_hz - 2  # both ways, at the blend's rate
+    assert handing_over.sum() >= 2 * FIXED_LOAD.handover_time_s * FIXED_LOAD.sample_hz - 2  # both ways, at the blend's rate
     # while the laws hand over, the command moves no faster than the laws themselves move outside it
     assert steps[handing_over].max() <= 1.5 * steps[~handing_over].max() + 1e-3
 
@@ -166,10 +168,22 @@ def test_a_stop_restarts_the_load_estimate_from_zero() -> None:
     state = controller.bicycle_arrays.state  # type: ignore[union-attr]
     for _ in range(300):
         _tick(controller, 3.0)
-    state[ba.BS_LOAD] = 9.0  # as learnt while riding
+    state[ba.BS_LOAD], state[ba.BS_KNOWN] = 9.0, 1.0  # as learnt while riding
     for _ in range(10):
         _tick(controller, 0.5)  # below v_off: handed over
-    assert controller.bicycle_state["load_kg"] == 0.0
+    assert controller.bicycle_state["load_kg"] == 0.0 and state[ba.BS_KNOWN] == 0.0
+
+
+def test_the_law_waits_for_the_load_estimate() -> None:
+    """Rolling with too little steering for the roll row to tell the load: the standstill law stays."""
+    controller = AssistController(replace(BICYCLE, handover_time_s=0.1, standstill_mode=AssistMode.OFF))
+    for _ in range(2000):
+        _tick(controller, 3.0)  # a bike that does not move: no information
+    assert controller.bicycle_state["blend"] == 0.0
+    controller.bicycle_arrays.state[ba.BS_S11] = 2 * ba.LOAD_INFORMATION_MIN  # type: ignore[union-attr]
+    for _ in range(200):
+        _tick(controller, 3.0)
+    assert controller.bicycle_state["blend"] == 1.0
 
 
 def test_a_fixed_load_is_used_when_not_estimated() -> None:

@@ -1,5 +1,7 @@
-"""The run-time oscillation monitor: trips on sustained limit cycles above the steering band,
-not on riding; a forced unstable setting on the simulated bike trips it, normal riding does not."""
+"""The run-time oscillation monitor: trips on sustained limit cycles above the steering band and
+on the assist banging between its limits, not on riding; a forced unstable setting on the
+simulated bike trips it, normal riding does not (the same through the batch engine, in simulated
+time: tests/controller/test_oscillation_batch.py)."""
 
 from __future__ import annotations
 
@@ -90,16 +92,22 @@ def test_limiter_alternation_trips_and_slow_saturated_strokes_do_not() -> None:
 def test_the_paper_dob_on_the_sticking_tyre_trips_the_monitor() -> None:
     """Forced unstable setting: the paper's DOB (target J_R, ω_c 8 Hz), which the robust analysis
     calls unstable against the stuck patch, limit-cycles on the simulated bike at the limiter;
-    the monitor catches it within seconds, with the rider steering and with the hands off."""
+    the monitor catches it within 1.5 s, with the rider steering and with the hands off."""
     paper = AssistConfig(omega_c_hz=8.0).with_paper_target()
     riding = _sim(paper, 6.0, mass_kg=10.0)
     monitor, t_trip = _monitor_run(riding)
-    assert t_trip is not None and t_trip < 4.0, monitor.longest_runs
-    assert monitor.reason is OscillationReason.LIMITER_ALTERNATION
+    assert t_trip is not None and t_trip < 1.5, monitor.longest_runs
+    assert monitor.reason is OscillationReason.LIMITER_BANG_BANG
     assert 1.2 < monitor.frequency_hz < 4.0
     hands_off = _sim(paper, 6.0, mass_kg=10.0, rider_profile="torque_sine", rider_params={"amplitude_nm": 0.0}, grab_torque_nm=2.0)
     monitor, t_trip = _monitor_run(hands_off)
-    assert t_trip is not None and monitor.reason is OscillationReason.LIMITER_ALTERNATION
+    assert t_trip is not None and t_trip < 2.5 and monitor.reason is OscillationReason.LIMITER_BANG_BANG
+    # without the bang-bang detector the alternation detector catches them, later
+    slow = OscillationConfig(bang_bang_reversals=1000)
+    monitor, t_slow = _monitor_run(riding, slow)
+    assert monitor.reason is OscillationReason.LIMITER_ALTERNATION and t_slow is not None and t_slow > 2.0
+    monitor, t_slow = _monitor_run(hands_off, slow)
+    assert monitor.reason is OscillationReason.LIMITER_ALTERNATION and t_slow is not None and t_slow > 3.0
 
 
 RIDING = {
@@ -129,6 +137,7 @@ def test_normal_riding_does_not_trip_with_margin(law: str, case: str) -> None:
     assert t_trip is None, (monitor.reason, monitor.frequency_hz)
     cfg = monitor.config
     assert max(monitor.longest_runs.values()) <= min(cfg.half_cycles, cfg.limiter_reversals) // 3
+    assert monitor.longest_runs["bang_bang"] < cfg.bang_bang_reversals  # at most the quick first stroke
 
 
 @pytest.mark.parametrize(

@@ -5,7 +5,6 @@ real bike's token even on loopback. (The browser side is tests/web/test_cross_or
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterator
 
 import httpx
@@ -109,8 +108,7 @@ def test_the_can_backend_needs_a_token_even_on_loopback() -> None:
         assert token and live.app.state.writes_require_token  # generated and printed at start
         c = live.client
         for path in ("/api/reset", "/api/estop", "/api/heartbeat"):
-            assert c.post(path).status_code == 401, path
-        time.sleep(1.05)  # three failures a second per client, then 429 (test_auth)
+            assert c.post(path).status_code == 401, path  # no token: no guess, never throttled (test_auth)
         assert c.patch("/api/config", json={"torque_limit_nm": 4.0}).status_code == 401
         ok = {"Authorization": f"Bearer {token}"}
         wait_for(lambda: c.post("/api/reset", headers=ok).json()["safe_state"] is False, 10.0, "reset with the token", 0.05)

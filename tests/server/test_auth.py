@@ -6,13 +6,12 @@ ever goes to a non-loopback address.
 
 from __future__ import annotations
 
-import time
-
 from collections.abc import Iterator
 
+import httpx
 import pytest
 
-from server.api.auth import is_loopback, resolve_token, token_ok, writes_require_token
+from server.api.auth import FailedAttempts, is_loopback, resolve_token, token_ok, writes_require_token
 from server.api.settings import Settings
 from tests.server.conftest import LiveServer, start_server, test_settings
 
@@ -42,7 +41,16 @@ def public_server() -> Iterator[LiveServer]:
         stop()
 
 
+def _fresh_throttle(live: LiveServer, **limits: float) -> FailedAttempts:
+    """A new failure throttle for the app (the module's server outlives each test's failures);
+    short delays keep a run of wrong tokens quick (no test reads a clock: only the answers)."""
+    failures = FailedAttempts(**{"base_delay_s": 0.01, "max_delay_s": 0.02, **limits})  # type: ignore[arg-type]
+    live.app.state.failed_tokens = failures
+    return failures
+
+
 def test_off_loopback_generates_a_token_and_requires_it(public_server: LiveServer, capsys: pytest.CaptureFixture[str]) -> None:
+    _fresh_throttle(public_server)
     c = public_server.client
     token = public_server.settings.token
     assert token
@@ -57,9 +65,8 @@ def test_off_loopback_generates_a_token_and_requires_it(public_server: LiveServe
         assert r.headers.get("www-authenticate") == "Bearer"
         assert c.post("/api/estop", headers=headers).status_code == 401
         assert c.post("/api/reset", headers=headers).status_code == 401
-        # a fourth failure within the second: refused before the token is even looked at
-        assert c.post("/api/heartbeat", headers=headers).status_code == 429
-        time.sleep(1.05)  # the client's failures of the last second have aged out
+    # the fourth wrong token (the other two kinds sent none): answered late, 429
+    assert c.post("/api/heartbeat", headers={"Authorization": "Bearer wrong"}).status_code == 429
     assert c.get("/api/config").json() == before
     assert c.get("/api/state").json()["safe_state"] is False
     ok = {"Authorization": f"Bearer {token}"}
@@ -68,15 +75,37 @@ def test_off_loopback_generates_a_token_and_requires_it(public_server: LiveServe
     assert c.post("/api/heartbeat", headers=ok).status_code == 204
 
 
-def test_a_run_of_failed_tokens_is_slowed_down_per_client(public_server: LiveServer) -> None:
-    c = public_server.client
-    wrong = {"Authorization": "Bearer guess"}
-    codes = [c.post("/api/heartbeat", headers=wrong).status_code for _ in range(10)]
-    assert codes[:3] == [401] * 3 and set(codes[3:]) == {429}
-    r = c.post("/api/heartbeat", headers={"Authorization": f"Bearer {public_server.settings.token}"})
-    assert r.status_code == 429 and r.headers["retry-after"] == "1"  # even the right token waits out the second
-    time.sleep(1.05)
-    assert c.post("/api/heartbeat", headers={"Authorization": f"Bearer {public_server.settings.token}"}).status_code == 204
+def _client_at(live: LiveServer, address: str) -> httpx.Client:
+    """An httpx client whose requests come from `address` (127.0.0.0/8: another client to the throttle)."""
+    return httpx.Client(base_url=live.url, timeout=10.0, transport=httpx.HTTPTransport(local_address=address))
+
+
+def test_a_run_of_wrong_tokens_never_refuses_the_right_ones_estop_or_reset(public_server: LiveServer) -> None:
+    """The issue's case: a client's missing and mistyped tokens, then the operator's e-stop and
+    reset with the right token from the same client — both served; wrong tokens stay refused,
+    each one beyond the free ones answered late with a 429 of its own."""
+    failures = _fresh_throttle(public_server, free=3)
+    token = public_server.settings.token
+    ok, wrong = {"Authorization": f"Bearer {token}"}, {"Authorization": "Bearer guess"}
+    public_server.client.post("/api/reset", headers=ok)
+    with _client_at(public_server, "127.0.0.2") as c:
+        codes = [c.post("/api/heartbeat").status_code for _ in range(4)]  # a page before the token was pasted
+        codes += [c.post(path, headers=wrong).status_code for path in ("/api/estop", "/api/reset", "/api/heartbeat") * 3]
+        assert codes == [401] * 4 + [401, 401, 401] + [429] * 6
+        assert failures.recent("127.0.0.2") == 9  # the wrong tokens; no token is no guess
+        assert public_server.client.get("/api/state").json()["safe_state"] is False  # nothing applied
+        r = c.post("/api/estop", headers=ok, json={"cause": "the right token after the guesses"})
+        assert r.status_code == 200, r.text
+        assert r.json()["safe_state"] is True and r.json()["detail"] == "the right token after the guesses"
+        r = c.post("/api/reset", headers=ok)
+        assert r.status_code == 200 and r.json()["safe_state"] is False, r.text
+        assert c.post("/api/heartbeat", headers=ok).status_code == 204
+        late = c.post("/api/estop", headers=wrong)  # still refused, and still slowed
+        assert late.status_code == 429 and late.headers["retry-after"] == "1" and "answered late" in late.json()["detail"]
+        assert failures.recent("127.0.0.2") == 10
+    with _client_at(public_server, "127.0.0.3") as other:  # per client: another address starts afresh
+        assert other.post("/api/heartbeat", headers=wrong).status_code == 401
+    assert public_server.client.get("/api/state").json()["safe_state"] is False
 
 
 def test_configured_token_on_loopback_is_required() -> None:

@@ -13,7 +13,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from controller.assist import (
+    BICYCLE_DAMPING_RANGE_NMS_PER_RAD,
     BICYCLE_GAIN_RANGE,
+    BICYCLE_LOW_HZ_RANGE,
     HANDOVER_HYSTERESIS_RANGE_M_S,
     HANDOVER_SPEED_RANGE_M_S,
     HANDOVER_TIME_RANGE_S,
@@ -70,6 +72,9 @@ FIELD_VALUES: dict[str, st.SearchStrategy[Any]] = {
     "handover_speed_m_s": _within(*HANDOVER_SPEED_RANGE_M_S),
     "handover_hysteresis_m_s": _within(*HANDOVER_HYSTERESIS_RANGE_M_S),
     "handover_time_s": _within(*HANDOVER_TIME_RANGE_S),
+    "bicycle_damping_nms_per_rad": _within(*BICYCLE_DAMPING_RANGE_NMS_PER_RAD),
+    "bicycle_low_gain": _within(*BICYCLE_GAIN_RANGE),
+    "bicycle_low_hz": _within(*BICYCLE_LOW_HZ_RANGE),
     "standstill_mode": st.sampled_from([m.value for m in AssistMode]),
     "estimate_load": st.booleans(),
     "spring": st.sampled_from([s.value for s in SpringType]),
@@ -351,3 +356,17 @@ def test_guard_verdicts_are_immutable() -> None:
     verdict = guard(BASE)
     with pytest.raises(dataclasses.FrozenInstanceError):
         verdict.free = verdict.free  # type: ignore[misc]
+
+
+def test_the_bicycle_law_is_judged_on_the_rolling_bike_too() -> None:
+    accepted = check_stability(replace(BASE, mode=AssistMode.BICYCLE), force=False)
+    assert accepted.rolling is not None and accepted.rolling.stable_everywhere and accepted.stable
+    assert "rolling envelope" in accepted.describe()
+    assert guard(BASE).rolling is None  # the standstill laws: the standstill guard as before
+    feeding_the_load_back = replace(BASE, mode=AssistMode.BICYCLE, load_share=0.4)
+    with pytest.raises(Unstable) as refused:
+        check_stability(feeding_the_load_back, force=False)
+    detail = refused.value.detail
+    assert "on the rolling bike at" in detail["message"] and detail["rolling"]["stable_everywhere"] is False
+    assert detail["envelope_point"]["margin_per_s"] > 0
+    assert not check_stability(feeding_the_load_back, force=True).stable  # forced: applied, still unstable

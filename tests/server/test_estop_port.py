@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import time
@@ -162,6 +163,115 @@ def test_a_flood_of_idle_connections_cannot_hold_the_port(server: LiveServer) ->
     finally:
         for s in idle:
             s.close()
+    _assisting(server)
+
+
+def _from(address: str) -> httpx.Client:
+    """Requests from `address` (127.0.0.0/8): the port counts wrong tokens per client address."""
+    return httpx.Client(timeout=10.0, transport=httpx.HTTPTransport(local_address=address))
+
+
+def test_after_a_run_of_wrong_tokens_the_right_ones_estop_is_applied(server: LiveServer) -> None:
+    """The issue's case on the port: missing and wrong tokens from one client, then its e-stop
+    with the right token — applied; a wrong token stays refused, beyond the free ones with a 429
+    answered late (the port's throttle: server.api.auth.FailedAttempts, 3 free)."""
+    url = _port_url(server)
+    own = {"Origin": server.url}  # the dashboard's page: the refusals carry its CORS headers, so it can read them
+    _assisting(server)
+    audits = _port_audits(server)
+    with _from("127.0.0.4") as c:
+        codes = [c.post(url, json={"cause": "x"}, headers=own).status_code for _ in range(4)]  # no token: no guess
+        wrong = [c.post(url, json={"cause": "x"}, headers={**own, "Authorization": "Bearer guess"}) for _ in range(5)]
+        codes += [r.status_code for r in wrong]
+        assert codes == [401] * 4 + [401, 401, 401, 429, 429], codes
+        assert all(r.headers["access-control-allow-origin"] == server.url for r in wrong)
+        assert "answered late" in wrong[-1].json()["detail"] and wrong[-1].headers["retry-after"] == "1"
+        assert not _safe(server) and _port_audits(server) == audits  # nothing applied
+        r = c.post(url, json={"cause": "right token after the guesses"}, headers={**own, **AUTH})
+        assert r.status_code == 200 and r.json()["estop"] == "applied", r.text
+        status = server.client.get("/api/status").json()["safety"]
+        assert status["safe_state"] and status["detail"] == "e-stop port: right token after the guesses"
+        _assisting(server)
+        assert c.post(url, headers={"Authorization": "Bearer guess"}).status_code == 429  # still slowed
+        assert not _safe(server)
+    with _from("127.0.0.5") as other:  # per client address
+        assert other.post(url, headers={"Authorization": "Bearer guess"}).status_code == 401
+
+
+def _raw_estop(url: str, token: str, source: str = "127.0.0.1") -> socket.socket:
+    """A connection from `source` with one e-stop request sent on it (its answer not read yet)."""
+    u = httpx.URL(url)
+    sock = socket.create_connection((u.host, u.port), timeout=10.0, source_address=(source, 0))
+    sock.sendall(f"POST /api/estop HTTP/1.1\r\nHost: {u.netloc.decode()}\r\n"
+                 f"Authorization: Bearer {token}\r\nContent-Length: 0\r\n\r\n".encode())
+    return sock
+
+
+def test_a_slowed_wrong_token_holds_neither_the_port_nor_the_right_tokens_estop(server: LiveServer) -> None:
+    """A client's wrong tokens answered late (the 8th of a run: MAX_DELAY_S) while the same client's
+    e-stop with the right token, on another connection, is applied and answered first."""
+    url = _port_url(server)
+    _assisting(server)
+    guesses = [_raw_estop(url, "guess", "127.0.0.6") for _ in range(8)]
+    try:
+        deadline = time.monotonic() + 10.0  # the first three are refused at once
+        answered = 0
+        while answered < 3 and time.monotonic() < deadline:
+            ready, _, _ = select.select(guesses, [], [], 0.1)
+            answered = len(ready)
+        assert answered >= 3
+        with _from("127.0.0.6") as c:
+            r = c.post(url, headers=AUTH)
+        assert r.status_code == 200 and _safe(server)
+        # the longest-held wrong answer (4 s) is still pending when the e-stop's came back
+        pending = [g for g in guesses if not select.select([g], [], [], 0)[0]]
+        assert pending, "every wrong token was answered before the e-stop"
+        for g in pending:
+            g.settimeout(10.0)
+            assert g.recv(4096).startswith(b"HTTP/1.1 429")  # then answered: refused
+    finally:
+        for g in guesses:
+            g.close()
+    _assisting(server)
+
+
+def test_a_killed_port_process_is_replaced_on_the_same_port_and_its_death_recorded(server: LiveServer) -> None:
+    """SIGKILL the port process while its loop lives: a new one serves the same URL (the server
+    keeps the listening socket and its end of the wire), an e-stop made meanwhile is applied, not
+    lost, and the death is an event with its cause."""
+    status = server.client.get("/api/status").json()
+    before, loop_pid = status["loop"]["estop_port"], status["loop"]["pid"]
+    assert before["alive"]
+    _assisting(server)
+    os.kill(before["pid"], signal.SIGKILL)
+    during = _raw_estop(before["url"], TOKEN)  # queued on the listening socket if no process serves it yet
+
+    def replaced() -> bool:
+        info = server.client.get("/api/status").json()["loop"]["estop_port"]
+        return bool(info["alive"]) and info["pid"] != before["pid"]
+
+    wait_for(replaced, 10.0, "a new e-stop port process")  # a hang detector, not a timing bar
+    try:
+        assert during.recv(4096).startswith(b"HTTP/1.1 200")  # served by the new process
+    finally:
+        during.close()
+    assert _safe(server)
+    status = server.client.get("/api/status").json()
+    after = status["loop"]["estop_port"]
+    assert after["url"] == before["url"] and after["port"] == before["port"]
+    assert after["restarts"] == before["restarts"] + 1
+    assert after["last_exit"]["pid"] == before["pid"] and after["last_exit"]["how"] == "killed by signal SIGKILL"
+    assert status["loop"]["pid"] == loop_pid and status["loop"]["alive"]  # the loop was not touched
+    died = [e for e in status["events"] if e["kind"] == "estop_port_died"]
+    assert died and died[-1]["cause"] == "estop_port_process"
+    assert f"e-stop port process {before['pid']} ended (killed by signal SIGKILL)" in died[-1]["detail"]
+    started = [e for e in status["events"] if e["kind"] == "estop_port_started"][-1]
+    assert f"e-stop port process {after['pid']} on {after['url']}" in started["detail"] and f"replacing {before['pid']}" in started["detail"]
+    assert not alive(before["pid"])
+    _assisting(server)
+    r = httpx.post(after["url"], json={"cause": "after the replacement"}, headers=AUTH, timeout=5.0)
+    assert r.status_code == 200 and r.json()["estop"] == "applied"
+    assert server.client.get("/api/status").json()["safety"]["detail"] == "e-stop port: after the replacement"
     _assisting(server)
 
 

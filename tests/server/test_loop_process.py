@@ -254,6 +254,45 @@ def test_a_stalled_loop_is_unhealthy_and_latches_when_it_resumes() -> None:
         client.stop()
 
 
+def test_an_estop_to_a_loop_stalled_until_its_channel_is_full_blocks_nothing() -> None:
+    """The loop process stopped long enough for the command channel to fill up (≈ 3 s of
+    heartbeats): a REST e-stop must not block the server (it did: the heartbeat thread blocked in
+    its write holding the channel's lock, and the e-stop then blocked the event loop), a change
+    is refused at once with nothing changed, and the e-stop is applied once the loop resumes."""
+    import threading
+
+    import httpx
+
+    from server.loop.client import _has_room
+
+    live, stop = start_server(test_settings())
+    try:
+        c = live.client
+        assert c.post("/api/reset").json()["safe_state"] is False
+        before = c.get("/api/config").json()
+        pid = live.loop.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)
+        answers: list[httpx.Response] = []
+        try:
+            wait_for(lambda: not _has_room(live.loop._conn), 60.0, "the command channel full", poll_s=0.05)
+            sender = threading.Thread(target=lambda: answers.append(httpx.post(live.url + "/api/estop", timeout=30.0)))
+            sender.start()
+            wait_for(lambda: len(live.loop._late_estops) == 1, 10.0, "the e-stop queued for the loop")
+            assert c.get("/healthz").status_code == 503  # the server answers meanwhile (stalled loop)
+            r = c.patch("/api/config", json={"omega_c_hz": 2.5})
+            assert r.status_code == 503 and "not reading its commands" in r.json()["detail"], r.text
+            assert not answers  # the e-stop waits for the loop, not refused
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        sender.join(30.0)
+        assert answers and answers[0].status_code == 200, answers
+        assert answers[0].json()["safe_state"] is True and answers[0].json()["cause"] == "estop"
+        assert c.get("/api/config").json() == before
+    finally:
+        stop()
+
+
 def test_watchdog_on_a_hardware_backend_stall() -> None:
     client = _client(FAKE, {"hardware": True}, watchdog_s=0.1)
     try:

@@ -49,7 +49,7 @@ DEFAULT_TARGET = {"target_inertia_kgm2": DEFAULT_TARGET_INERTIA_KGM2, "target_da
 @pytest.fixture(scope="module")
 def live() -> Iterator[LiveServer]:
     server, stop = start_server(test_settings(token=TOKEN))
-    server.app.state.failed_tokens = FailedAttempts(per_s=1_000_000)  # the token test fails on purpose, more than 3 a second
+    server.app.state.failed_tokens = FailedAttempts(free=1_000_000)  # the token test sends wrong tokens on purpose
     try:
         yield server
     finally:

@@ -79,7 +79,8 @@ def test_too_many_pending_analyses_are_refused_busy(monkeypatch: pytest.MonkeyPa
 
 
 def test_worker_process_judges_and_a_killed_worker_is_replaced() -> None:
-    service = sg.StabilityGuard(workers=1)
+    events: list[tuple[str, str, str]] = []
+    service = sg.StabilityGuard(workers=1, on_event=lambda *e: events.append(e))
     try:
         verdict = service.verdict(STABLE)
         assert verdict.stable and service.computed == 1
@@ -98,6 +99,9 @@ def test_worker_process_judges_and_a_killed_worker_is_replaced() -> None:
         new_pid = service.worker_pid()
         assert new_pid is not None and new_pid != pid
         assert service.verdict(STABLE) is verdict  # the cache survived the worker
+        # the death is an event with its cause, once (when found: at the next request)
+        assert [(kind, cause) for kind, cause, _ in events] == [("guard_worker_died", "guard_worker")]
+        assert f"{pid} killed by signal SIGKILL" in events[0][2] and service.replaced == 1
     finally:
         service.close()
     wait_for(lambda: not alive(new_pid), 5.0, "the worker ended by close()")
@@ -126,6 +130,8 @@ def test_patch_while_the_guard_worker_dies_is_503_and_changes_nothing() -> None:
         again = c.patch("/api/config", json={"omega_c_hz": 2.2})
         assert again.status_code == 200, again.text
         assert again.json()["omega_c_hz"] == 2.2
+        died = [e for e in c.get("/api/status").json()["events"] if e["kind"] == "guard_worker_died"]
+        assert len(died) == 1 and f"{pid} killed by signal SIGKILL" in died[0]["detail"], died
     finally:
         stop()
 

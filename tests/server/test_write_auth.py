@@ -32,7 +32,7 @@ KNOWN_METHODS = STATE_CHANGING | {"GET", "HEAD"}
 
 def _app(**settings: Any) -> Any:
     app = create_app(test_settings(**settings))
-    app.state.failed_tokens = FailedAttempts(per_s=1_000_000)  # the sweep makes many failures on purpose
+    app.state.failed_tokens = FailedAttempts(free=1_000_000)  # the sweep makes many failures on purpose
     return app
 
 
@@ -133,13 +133,59 @@ def test_the_demo_on_loopback_needs_no_token_for_any_write() -> None:
         assert client.request(method, path).status_code not in (401, 403, 429), (method, path)
 
 
-def test_a_run_of_failures_is_refused_with_429_even_with_the_right_token() -> None:
-    app = create_app(test_settings(token="tok-123"))
+def test_after_a_run_of_wrong_tokens_the_right_one_still_passes_at_once() -> None:
+    """The throttle slows each wrong token of a client (401 within the free ones, then 429 answered
+    late), never the client: the right token, the e-stop's and the reset's too, is served at once."""
+    app, loop = _audited_app()
+    failures = app.state.failed_tokens = FailedAttempts(free=3, base_delay_s=0.001, max_delay_s=0.002)
     client = _client(app)
-    codes = [client.post("/api/heartbeat", headers={"Authorization": "Bearer guess"}).status_code for _ in range(5)]
-    assert codes == [401, 401, 401, 429, 429]
-    r = client.post("/api/heartbeat", headers={"Authorization": "Bearer tok-123"})
-    assert r.status_code == 429 and r.headers["retry-after"] == "1"
+    wrong, ok = {"Authorization": "Bearer guess"}, {"Authorization": "Bearer tok-123"}
+    answers = [client.post("/api/heartbeat", headers=wrong) for _ in range(6)]
+    assert [r.status_code for r in answers] == [401, 401, 401, 429, 429, 429]
+    assert all(r.headers["www-authenticate"] == "Bearer" for r in answers)
+    late = answers[-1]
+    assert late.headers["retry-after"] == "1" and "answered late" in late.json()["detail"]
+    assert "this one after 0.002 s" in late.json()["detail"]  # the delay doubled to its cap
+    assert failures.recent("testclient") == 6
+    # no token at all is no guess: 401 at once, not counted (a page opened before the token was pasted)
+    for _ in range(5):
+        r = client.post("/api/reset")
+        assert r.status_code == 401 and r.json()["detail"] == "a valid bearer token is required for writes"
+    assert failures.recent("testclient") == 6
+    r = client.post("/api/estop", headers=ok, json={"cause": "after the guesses"})
+    assert r.status_code == 200 and loop.stops == ["after the guesses"]
+    r = client.post("/api/reset", headers=ok)
+    assert r.status_code == 200 and loop.resets == ["POST /api/reset"]
+    assert client.post("/api/heartbeat", headers=ok).status_code == 204
+    assert failures.recent("testclient") == 6  # the right token is never counted
+    assert client.post("/api/heartbeat", headers=wrong).status_code == 429  # and wrong ones stay slowed
+    assert loop.beats == 1
+
+
+def test_a_client_may_have_only_so_many_slowed_answers_pending() -> None:
+    failures = FailedAttempts(free=0, max_delayed=2)
+    first, second, third = (failures.refusal("a", token_sent=True) for _ in range(3))
+    assert (first.status, first.held, first.delay_s > 0) == (429, True, True)
+    assert second.held and not third.held and third.delay_s == 0.0  # no slot left: refused at once
+    assert "at once" in third.detail and third.status == 429
+    assert failures.refusal("b", token_sent=True).held  # another client's slots are its own
+    failures.release("a")
+    assert failures.refusal("a", token_sent=True).held
+    assert not failures.refusal("a", token_sent=False).held  # no token: never delayed
+
+
+def test_the_live_views_unlock_counts_wrong_tokens_and_never_locks_out_the_right_one() -> None:
+    from server.api.lifespan import view_token_check
+
+    failures = FailedAttempts(free=2)
+    check = view_token_check(test_settings(token="tok-123"), failures)
+    who = "live view client 1"
+    assert check(None, who) == "locked: enter the token and press Unlock"
+    assert [check("guess", who) for _ in range(4)] == ["wrong token: writes stay locked"] * 2 + [
+        "too many wrong tokens: writes stay locked; wait"] * 2
+    assert failures.recent(who) == 4
+    assert check("tok-123", who) is None  # after the run of wrong ones: unlocked at once
+    assert not failures._held  # the view never holds a delayed answer (viser's shared callback threads)
 
 
 class FakeMonotonic:
@@ -150,30 +196,29 @@ class FakeMonotonic:
         return self.t
 
 
-def test_failed_attempts_count_per_client_within_one_second(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_wrong_tokens_count_per_client_within_the_window_and_the_delay_doubles_to_a_cap(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     clock = FakeMonotonic()
     monkeypatch.setattr(auth.time, "monotonic", clock)
-    failures = FailedAttempts(per_s=3)
-    assert not failures.blocked("a")
-    for _ in range(2):
-        failures.failed("a")
-    assert not failures.blocked("a")
-    failures.failed("a")
-    assert failures.blocked("a") and not failures.blocked("b")  # per client
-    clock.t += 1.0
-    assert failures.blocked("a")  # exactly one second old still counts
+    failures = FailedAttempts(free=3, window_s=60.0, base_delay_s=0.25, max_delay_s=4.0)
+    assert [failures.failed("a") for _ in range(3)] == [(1, 0.0), (2, 0.0), (3, 0.0)]  # the free ones
+    assert [failures.failed("a")[1] for _ in range(7)] == [0.25, 0.5, 1.0, 2.0, 4.0, 4.0, 4.0]
+    assert failures.failed("b") == (1, 0.0) and failures.recent("a") == 10  # per client
+    clock.t += 60.0
+    assert failures.recent("a") == 10  # exactly a window old still counts
     clock.t += 1e-6
-    assert not failures.blocked("a")  # older than a second: forgotten
-    failures.failed("a")
-    assert not failures.blocked("a")
+    assert failures.recent("a") == 0  # older: forgotten
+    assert failures.failed("a") == (1, 0.0)
+    refused = failures.refusal("a", token_sent=True)
+    assert (refused.status, refused.delay_s, refused.recent) == (401, 0.0, 2)
 
 
 def test_failed_attempts_keep_bounded_memory(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(auth.time, "monotonic", FakeMonotonic())
-    failures = FailedAttempts(per_s=1)
+    failures = FailedAttempts(free=0)
     for k in range(4097):
         failures.failed(f"client-{k}")
-    assert len(failures._seen) == 4096 and "client-0" not in failures._seen and failures.blocked("client-4096")
+    assert len(failures._seen) == 4096 and "client-0" not in failures._seen and failures.recent("client-4096") == 1
     for _ in range(100):
         failures.failed("x")
     assert len(failures._seen["x"]) == 64
@@ -191,15 +236,20 @@ class _Events:
 
 
 class _Loop:
-    """Just enough of LoopClient for POST /api/heartbeat, POST /api/estop and the audit."""
+    """Just enough of LoopClient for POST /api/heartbeat, /api/estop, /api/reset and the audit."""
 
     def __init__(self) -> None:
         self.events = _Events()
         self.beats = 0
         self.stops: list[str] = []
+        self.resets: list[str] = []
 
     def heartbeat(self) -> None:
         self.beats += 1
+
+    def reset(self, who: str) -> dict[str, Any]:
+        self.resets.append(who)
+        return {"safe_state": False, "cause": None, "detail": "", "since": None, "entries": {}}
 
     async def estop_async(self, cause: str) -> dict[str, Any]:
         self.stops.append(cause)
@@ -208,7 +258,7 @@ class _Loop:
 
 def _audited_app() -> tuple[Any, _Loop]:
     app = create_app(test_settings(token="tok-123"))
-    app.state.failed_tokens = FailedAttempts(per_s=1_000_000)
+    app.state.failed_tokens = FailedAttempts(free=1_000_000)
     loop = _Loop()
     app.state.loop = loop
 

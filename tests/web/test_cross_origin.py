@@ -144,7 +144,8 @@ def test_the_dashboard_writes_without_a_token_on_the_open_demo(page: Any, open_s
     page.wait_for_function("document.getElementById('s-t_s').textContent !== '—'", timeout=15_000)
     page.wait_for_function("document.getElementById('status-line').textContent.includes('backend')", timeout=15_000)
     page.click("#estop")
-    page.wait_for_function("document.body.innerText.includes('SAFE')", timeout=10_000)
+    # the button's own result (the page's other text has "SAFE" too: the tuning panel's verdict)
+    page.wait_for_function("document.getElementById('apply-result').textContent.startsWith('E-stop')", timeout=10_000)
     status = open_server.http.get("/api/status").json()
     assert status["safety"]["safe_state"] is True
     # the dashboard's page may call the e-stop port (its CORS admits the server's own origin only)
@@ -189,7 +190,8 @@ def test_the_dashboard_estop_falls_back_to_rest_when_the_port_fails(page: Any, o
     page.goto(open_server.url + "/")
     page.wait_for_function("document.getElementById('status-line').textContent.includes('backend')", timeout=15_000)
     page.click("#estop")
-    page.wait_for_function("document.body.innerText.includes('SAFE')", timeout=10_000)
+    # the button's own result (the page's other text has "SAFE" too: the tuning panel's verdict)
+    page.wait_for_function("document.getElementById('apply-result').textContent.startsWith('E-stop')", timeout=10_000)
     status = open_server.http.get("/api/status").json()
     assert status["safety"]["safe_state"] is True and status["safety"]["detail"] == "dashboard e-stop"
 

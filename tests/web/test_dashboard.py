@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -9,6 +11,7 @@ import pytest
 
 from controller.assist import DEFAULT_OMEGA_C_HZ
 
+from tests.server.processes import alive, wait_for
 from tests.web.conftest import LiveServer
 
 # Console errors Chromium logs for HTTP statuses the page handles on purpose.
@@ -113,3 +116,72 @@ def test_refused_unstable_change_shows_reason(page: Any, live_server: LiveServer
     assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(DEFAULT_OMEGA_C_HZ)
     page.screenshot(path=str(screenshots / "dashboard_refused.png"), full_page=True)
     assert unexpected_errors(page, also_allowed=("/api/config",)) == []
+
+
+# --- the E-STOP button and the e-stop port -------------------------------------------------------
+
+
+def _port(server: LiveServer) -> dict[str, Any]:
+    info = server.http.get("/api/status").json()["loop"]["estop_port"]
+    assert info is not None
+    return dict(info)
+
+
+def _estop_routes(server: LiveServer) -> list[str]:
+    """The routes of the e-stops audited so far, oldest first."""
+    return [e["cause"] for e in server.http.get("/api/status").json()["events"]
+            if e["kind"] == "write" and "/api/estop" in e["cause"]]
+
+
+def _through_the_port(page: Any, server: LiveServer, audited_before: int) -> None:
+    """The page's E-STOP was applied through the e-stop port (its answer, the loop's cause, the audit)."""
+    page.wait_for_function("document.getElementById('apply-result').textContent.includes('through the e-stop port')",
+                           timeout=10_000)
+    safety = server.http.get("/api/status").json()["safety"]
+    assert safety["safe_state"] is True and safety["detail"] == "e-stop port: dashboard e-stop", safety
+    wait_for(lambda: len(_estop_routes(server)) > audited_before, 5.0, "the e-stop's audit event")
+    assert _estop_routes(server)[audited_before:] == ["POST /api/estop (e-stop port)"]  # and none through REST
+
+
+def test_after_the_port_process_is_killed_the_button_uses_its_replacement(page: Any, live_server: LiveServer) -> None:
+    reset_config(live_server)
+    open_dashboard(page, live_server)
+    before = _port(live_server)
+    page.wait_for_function(f"ui.estopPort === {before['port']}", timeout=10_000)
+    os.kill(before["pid"], signal.SIGKILL)
+    wait_for(lambda: _port(live_server)["alive"] and _port(live_server)["pid"] != before["pid"], 10.0,
+             "a new e-stop port process")  # a hang detector, not a timing bar
+    after = _port(live_server)
+    assert after["url"] == before["url"] and not alive(before["pid"])
+    page.wait_for_function(f"ui.estopPort === {after['port']}", timeout=10_000)  # the page read the status again
+    audited = len(_estop_routes(live_server))
+    page.click("#estop")
+    _through_the_port(page, live_server, audited)
+    assert live_server.http.post("/api/reset", headers=live_server.auth).json()["safe_state"] is False
+
+
+def test_a_port_request_that_fails_reads_the_port_again_before_falling_back(page: Any, live_server: LiveServer) -> None:
+    """The first e-stop to the port fails at once (as the one in flight when its process died): the
+    page reads the port from GET /api/status again and sends it there, not through REST."""
+    reset_config(live_server)
+    port = _port(live_server)["port"]
+    seen: list[str] = []  # in order: "post" (to the port), "status" (GET /api/status) once the first post was made
+
+    def first_post_fails(route: Any) -> None:
+        if route.request.method == "POST":
+            seen.append("post")
+            if seen.count("post") == 1:
+                route.abort()
+                return
+        route.continue_()
+
+    page.route(f"http://127.0.0.1:{port}/**", first_post_fails)
+    open_dashboard(page, live_server)
+    page.wait_for_function(f"ui.estopPort === {port}", timeout=10_000)
+    page.on("request", lambda r: seen.append("status") if r.url.endswith("/api/status") and "post" in seen else None)
+    audited = len(_estop_routes(live_server))
+    page.click("#estop")
+    _through_the_port(page, live_server, audited)
+    tried = [k for k in seen if k == "post"]
+    assert len(tried) == 2 and "status" in seen[seen.index("post"):seen.index("post", seen.index("post") + 1)], seen
+    assert live_server.http.post("/api/reset", headers=live_server.auth).json()["safe_state"] is False

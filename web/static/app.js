@@ -24,6 +24,8 @@ const ui = {
   estopPort: null,     // the e-stop port's number (GET /api/status loop.estop_port), null: none
 };
 
+const ESTOP_PORT_TIMEOUT_MS = 1000; // an e-stop port that has not answered by then: the REST path
+
 // --- REST ---------------------------------------------------------------------------------
 
 function token() { return sessionStorage.getItem(TOKEN_KEY) || ""; }
@@ -92,8 +94,7 @@ async function pollStatus() {
   $("status-line").textContent =
     "backend " + (st.backend || "?") + " · loop " + rate + " · overruns " + (st.overruns ?? "—") +
     (safety.safe_state ? " · safe state: " + (safety.cause || "") + (safety.detail ? " (" + safety.detail + ")" : "") : "");
-  const port = st.loop && st.loop.estop_port;
-  ui.estopPort = port && port.alive ? port.port : null;
+  takeEstopPort(st);
   keepHeartbeat(st.heartbeat);
   const events = st.events || [];
   if (events.length !== ui.lastEventCount || (events.length && events[events.length - 1].t !== ui.lastEventT)) {
@@ -302,31 +303,62 @@ function renderVerdict(s, omega) {
 
 // --- safety buttons -----------------------------------------------------------------------
 
+// The e-stop port as GET /api/status last described it (its number: the page keeps its own host name).
+function takeEstopPort(st) {
+  const port = st && st.loop && st.loop.estop_port;
+  ui.estopPort = port && port.alive ? port.port : null;
+}
+
+// One e-stop through the port: "applied", "failed" (unreachable, reset, refused by CORS: at once)
+// or "slow" (no answer within ESTOP_PORT_TIMEOUT_MS), or the port's own refusal (its HTTP status).
+async function estopThroughPort(body) {
+  const headers = { "Content-Type": "application/json" };
+  if (token()) headers.Authorization = "Bearer " + token();
+  const abort = new AbortController();
+  const timer = setTimeout(() => abort.abort(), ESTOP_PORT_TIMEOUT_MS);
+  try {
+    const url = location.protocol + "//" + location.hostname + ":" + ui.estopPort + "/api/estop";
+    const res = await fetch(url, { method: "POST", headers, body: JSON.stringify(body), signal: abort.signal });
+    return res.ok ? "applied" : res.status;
+  } catch (_) {
+    return abort.signal.aborted ? "slow" : "failed";
+  } finally {
+    clearTimeout(timer);
+  }
+}
+
 // The e-stop goes to the e-stop port when the server has one: a process beside the loop, so it
-// does not wait behind this server's other requests (server/api/estop_port.py). When there is
-// none, or it does not answer 200 within a second, the same e-stop goes through POST /api/estop.
+// does not wait behind this server's other requests (server/api/estop_port.py). A port request
+// that fails at once (its process died: the server replaces it, same port) reads the port from
+// GET /api/status again and tries it once more; when there is none, or it does not answer 200,
+// the same e-stop goes through POST /api/estop.
 async function estop() {
   const body = { cause: "dashboard e-stop" };
-  if (ui.estopPort) {
-    const headers = { "Content-Type": "application/json" };
-    if (token()) headers.Authorization = "Bearer " + token();
-    const abort = new AbortController();
-    const timer = setTimeout(() => abort.abort(), 1000);
-    try {
-      const url = location.protocol + "//" + location.hostname + ":" + ui.estopPort + "/api/estop";
-      const res = await fetch(url, { method: "POST", headers, body: JSON.stringify(body), signal: abort.signal });
-      if (res.ok) {
-        showResult("apply-result", "E-stop: safe state (through the e-stop port)", "ok");
-        pollStatus();
-        return;
-      }
-    } catch (_) {
-      // unreachable, refused by CORS, or too slow: the REST path below
-    } finally {
-      clearTimeout(timer);
-    }
+  let outcome = ui.estopPort ? await estopThroughPort(body) : null;
+  if (outcome === "failed") {
+    await refreshEstopPort();
+    outcome = ui.estopPort ? await estopThroughPort(body) : null;
+  }
+  if (outcome === "applied") {
+    showResult("apply-result", "E-stop: safe state (through the e-stop port)", "ok");
+    pollStatus();
+    return;
   }
   await post("/api/estop", body, "E-stop");
+}
+
+// GET /api/status for the e-stop port only, within ESTOP_PORT_TIMEOUT_MS (else: no port, REST).
+async function refreshEstopPort() {
+  const abort = new AbortController();
+  const timer = setTimeout(() => abort.abort(), ESTOP_PORT_TIMEOUT_MS);
+  try {
+    const res = await fetch("/api/status", { headers: { Accept: "application/json" }, signal: abort.signal });
+    takeEstopPort(res.ok ? await res.json() : null);
+  } catch (_) {
+    ui.estopPort = null;
+  } finally {
+    clearTimeout(timer);
+  }
 }
 
 async function post(path, body, label) {

@@ -31,6 +31,7 @@ from controller.bicycle import (
     toddler_body,
 )
 from controller.parameter_sets import NAME_PATTERN
+from controller.rolling_robustness import rolling_report_dict
 from controller.params import SpringType
 from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN, Q_DAMPING
 from server.api.bicycle_schemas import BicycleAnalysisOut, CustomBicycleSetIn
@@ -174,7 +175,9 @@ def get_robustness(
     grid: Annotated[bool, Query(description="Include every grid point.")] = True,
 ) -> dict[str, Any]:
     report = loop.stability.robust(cfg, full=search == "full")
-    return {**report.as_dict(with_grid=grid), **_identity(cfg), "search": search}
+    # for the bicycle law part of the guard's verdict; for the standstill laws only reported
+    rolling = loop.stability.cached_call(rolling_report_dict, cfg, grid)
+    return {**report.as_dict(with_grid=grid), **_identity(cfg), "search": search, "rolling": rolling}
 
 
 # --- the moving bicycle (issue 14) ------------------------------------------------------------------
