@@ -49,6 +49,11 @@ from enum import Enum
 import numpy as np
 
 from controller.bicycle_assist import (
+    BS_BLEND,
+    BS_KNOWN,
+    BS_LOAD,
+    BS_SPEED,
+    BS_VALID,
     LOAD_MAX_KG,
     BicycleLaw,
     bicycle_commit,
@@ -533,13 +538,12 @@ class AssistController:
         return self._bicycle
 
     @property
-    def bicycle_state(self) -> dict[str, float]:
-        """What the bicycle law knows now: blend s (0 standstill law … 1 bicycle law), load estimate kg, speed m/s."""
-        from controller import bicycle_assist as ba
-
+    def bicycle_state(self) -> dict[str, float | bool]:
+        """What the bicycle law knows now: blend (0 the standstill law … 1 the bicycle law), the load it
+        uses (kg) and whether it is known yet, the speed (m/s), whether its observer has its inputs."""
         st = self._bicycle_state
-        return {"blend": float(st[ba.BS_BLEND]), "load_kg": float(st[ba.BS_LOAD]), "speed_m_s": float(st[ba.BS_SPEED]),
-                "observing": bool(st[ba.BS_VALID])}
+        return {"blend": float(st[BS_BLEND]), "load_kg": float(st[BS_LOAD]), "load_known": bool(st[BS_KNOWN]),
+                "speed_m_s": float(st[BS_SPEED]), "observing": bool(st[BS_VALID])}
 
     def _plan_bicycle(self, config: AssistConfig, tables: tuple[np.ndarray, np.ndarray] | None) -> None:
         """Point the bicycle law at `config`'s tables and settings; its state (observer, load, blend) carries on."""

@@ -258,9 +258,8 @@ TODDLER_EBIKE_BASE = WhippleParameters(
 )  # fmt: skip
 """The child-carrier e-bike without its front seat. Every value is an estimate (no bike was measured):
 
-- w 1.10 m, c 0.06 m, λ 20°: the wheelbase, trail and steer-axis tilt `hwio.ground.GroundParams`
-  already uses for the standstill sim, typical of Japanese 20-inch child-carrier e-bikes (upright
-  step-through frame, slack head angle ≈ 70°).
+- w 1.10 m, c 0.06 m, λ 20°: wheelbase, trail and steer-axis tilt typical of Japanese 20-inch
+  child-carrier e-bikes (upright step-through frame, slack head angle ≈ 70°).
 - rR = rF = 0.26 m: a 20 × 2.125 tyre on the 406 mm rim (203 mm + ≈ 57 mm tyre height).
 - wheels mR 4.0 kg (internal-gear hub, roller brake, heavy-duty tyre), mF 2.5 kg; spin inertia
   0.6·m·r² (between a hoop, 1.0, and the benchmark's 0.67 — more of the mass sits in the hub),

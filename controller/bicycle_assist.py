@@ -344,6 +344,7 @@ def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate
             _learn_load(bp, bs, roll_rad, theta_h_rad, speed_m_s, learning)
         else:
             bs[BS_LOAD] = bp[BP_LOAD_KG]
+            bs[BS_KNOWN] = 1.0  # configured
         _locate(bp, bs, speed_m_s)
         # x̂ = x̂⁻ + L·(y − C·x̂⁻)
         r0 = roll_rad - bs[BS_X + X_ROLL]

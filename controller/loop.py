@@ -69,6 +69,8 @@ class SafeCause(str, Enum):
     """Started latched: by setting, after a loop restart, or with a configuration the guard refuses."""
     SHUTDOWN = "shutdown"
     """The loop is stopping (torque ramped to zero before the backend closes)."""
+    SIM_REST = "sim_rest"
+    """The simulated bike was put at rest (POST /api/sim/rest): a deliberate stop, not a fault."""
     INJECTION_LIMIT = "injection_limit"
     """An injected test torque (an identification protocol) twisted the spring or moved the bar
     beyond the protocol's limits."""
@@ -356,8 +358,12 @@ class LoopCore:
 
     def estop(self, cause: str, wall_t: float | None = None) -> None:
         """Operator emergency stop: the safe state now, and 0 N·m from the next tick on (no ramp)."""
+        self.cut(SafeCause.ESTOP, cause or "emergency stop", wall_t)
+
+    def cut(self, cause: SafeCause, detail: str, wall_t: float | None = None) -> None:
+        """The safe state now with `cause`, and 0 N·m from the next tick on (no ramp), as an e-stop's."""
         self._cut = True
-        self.enter_safe_state(SafeCause.ESTOP, cause or "emergency stop", wall_t if wall_t is not None else time.time(), None)
+        self.enter_safe_state(cause, detail, wall_t if wall_t is not None else time.time(), None)
 
     def request_reset(self, who: str = "operator") -> None:
         """Leave the safe state at the start of the next tick (re-entered there if a cause persists)."""

@@ -38,13 +38,10 @@ def main(argv: list[str] | None = None) -> None:
     # python-can's socketcand client warns whenever a TCP read splits a frame's text; harmless here
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
 
-    options: dict[str, Any]
-    if args.backend == "sim":
-        options = {"mass_kg": args.mass_kg}
-    else:
-        options = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate, "rx_wait_s": 0.05}
-        if args.interface == "socketcand":
-            options.update(host=args.host, port=args.port)
+    can_options: dict[str, Any] = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate, "rx_wait_s": 0.05}
+    if args.interface == "socketcand":
+        can_options.update(host=args.host, port=args.port)
+    options: dict[str, Any] = {"sim": {"mass_kg": args.mass_kg}, "can": can_options}[args.backend]  # the options of each choice
     config = AssistConfig(omega_c_hz=args.omega_c, mode=AssistMode(args.mode))
     unusable = 0
     seen = Health.OK

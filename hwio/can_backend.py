@@ -14,7 +14,7 @@ frame (the frame that closes a sensor cycle) has arrived since the previous read
 up to `rx_wait_s` for one. It then returns the latest accepted value of every sensor.
 Frames with a wrong checksum or alive counter are counted and dropped, never used. So the
 bike's own sensor cycle paces a loop that calls `read()` right after each `write()`
-(`paces_loop`): the loop wakes when the frame arrives, and `rx_wait_s` is its watchdog.
+(`capabilities.paced_by_sensor_cycle`): the loop wakes when the frame arrives, and `rx_wait_s` is its watchdog.
 
 Staleness. Each sample carries `age_s`, the age of its per-tick (1 kHz) values on this
 process's clock. Older than `stale_after_s` (default 1.5 ms: one cycle missed) marks the
@@ -43,7 +43,7 @@ from typing import Any, Callable
 import can
 
 from controller.sample import Health, SensorSample
-from hwio.base import BackendCounters, BikeIO
+from hwio.base import BackendCapabilities, BackendCounters, BikeIO
 from hwio.frames import (
     DRIVE_FAULT_SIGNALS,
     DRIVE_STATUS,
@@ -88,6 +88,8 @@ class CanBike(BikeIO):
     """
 
     name = "can"
+    capabilities = BackendCapabilities(real_hardware=True, frame_tap=True, paced_by_sensor_cycle=True)
+    """The real bike; frames to a tap; the Encoders frame paces the loop (`cycles_last_read`)."""
 
     def __init__(
         self,
@@ -159,11 +161,6 @@ class CanBike(BikeIO):
     @property
     def counters(self) -> BackendCounters:
         return self._counters
-
-    @property
-    def paces_loop(self) -> bool:
-        """True: the loop is woken by the bike's sensor cycle (read() waits for it)."""
-        return True
 
     def read(self) -> SensorSample:
         self._cycle_seen = False

@@ -6,13 +6,14 @@ the tyre until the patch slides. We model the patch as one elasto-plastic bristl
 
     twist δ follows the handlebar, δ̇ = ω_H, while |k_t·δ| < T_scrub;
     once the patch slides, |k_t·δ| stays at T_scrub (the excess motion is slip);
-    T_scrub = r_scrub · N_f / (1 + v / v_ref)
+    T_scrub = r_scrub · N_f
 
 k_t is the tyre's torsional stiffness before sliding (N·m/rad), r_scrub the effective
 friction lever of the patch (for a circular patch of radius a and friction μ,
-r_scrub = 2/3·μ·a, in m), N_f the front-wheel normal force (N). Rolling makes the patch
-roll instead of twist: scrub fades with speed v over v_ref (in `hwio.sim` a moving bike is the
-rolling model, which has no scrub, so the rig runs at v = 0).
+r_scrub = 2/3·μ·a, in m), N_f the front-wheel normal force (N). This is the standing wheel
+only: rolling makes the patch roll instead of twist, and in `hwio.sim` a moving bike
+(`speed_m_s` > 0) is the rolling Whipple bike of `hwio.rolling`, which has no scrub and its own
+geometry (wheelbase, trail, steering-axis tilt: `controller.bicycle.TODDLER_EBIKE_BASE`).
 
 A **lean torque** adds to it when the bike is held leaning by φ (rad, left positive): the
 front-wheel load acting at the trail and the front-seat load ahead of the steering axis
@@ -50,29 +51,23 @@ class GroundParams:
         front_normal_force_n: N_f without the front-seat load, N.
         scrub_lever_m: r_scrub = 2/3·μ·a, m.
         tyre_torsional_stiffness_nm_per_rad: k_t, N·m/rad.
-        scrub_speed_ref_m_s: v_ref at which the scrub torque has halved, m/s.
         speed_m_s: forward speed v, m/s (0 = standstill, the paper's experiment and this module's
             model; > 0 selects the rolling bike in `hwio.sim`).
-        trail_m: mechanical trail, m.
+        trail_m: mechanical trail of the standing bike's lean torque, m.
         static_roll_rad: lean φ the bike is held at, rad (left positive).
         load_on_tyre_fraction: share of the front-seat weight on the front contact patch, 0…1.
         load_lever_m: distance of the front-seat load ahead of the steering axis, m.
-        wheelbase_m: b, m (not used by the standstill model; the rolling bike has its own geometry).
-        steering_axis_tilt_deg: λ, the steering axis from vertical, degrees (likewise).
         roll_time_constant_s: τ of the rider's balancing, s.
     """
 
     front_normal_force_n: float = 300.0
     scrub_lever_m: float = 0.0105
     tyre_torsional_stiffness_nm_per_rad: float = 40.0
-    scrub_speed_ref_m_s: float = 0.5
     speed_m_s: float = 0.0
     trail_m: float = 0.06
     static_roll_rad: float = 0.0
     load_on_tyre_fraction: float = 0.0
     load_lever_m: float = LOAD_RADIUS_M
-    wheelbase_m: float = 1.1
-    steering_axis_tilt_deg: float = 20.0
     roll_time_constant_s: float = 0.3
 
     def __post_init__(self) -> None:
@@ -80,14 +75,11 @@ class GroundParams:
             "front_normal_force_n": (0.0, 5000.0),
             "scrub_lever_m": (0.0, 0.1),
             "tyre_torsional_stiffness_nm_per_rad": (1e-3, 1e4),
-            "scrub_speed_ref_m_s": (1e-3, 100.0),
             "speed_m_s": (0.0, 15.0),
             "trail_m": (-0.2, 0.3),
             "static_roll_rad": (-0.5, 0.5),
             "load_on_tyre_fraction": (0.0, 1.0),
             "load_lever_m": (0.0, 1.0),
-            "wheelbase_m": (0.3, 3.0),
-            "steering_axis_tilt_deg": (0.0, 45.0),
             "roll_time_constant_s": (0.01, 10.0),
         }
         for name, (low, high) in checks.items():
@@ -100,8 +92,8 @@ class GroundParams:
         return self.front_normal_force_n + self.load_on_tyre_fraction * load_mass_kg * GRAVITY_M_S2
 
     def scrub_limit_nm(self, load_mass_kg: float) -> float:
-        """T_scrub: the torque at which the contact patch slides, N·m."""
-        return self.scrub_lever_m * self.normal_force_n(load_mass_kg) / (1.0 + self.speed_m_s / self.scrub_speed_ref_m_s)
+        """T_scrub: the torque at which the standing wheel's contact patch slides, N·m."""
+        return self.scrub_lever_m * self.normal_force_n(load_mass_kg)
 
     def lean_torque_nm(self, load_mass_kg: float, roll_rad: float) -> float:
         """T_lean at lean φ = roll_rad: gravity steering the bar into the lean, N·m (CCW positive)."""

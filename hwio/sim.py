@@ -65,7 +65,7 @@ from controller.params import (
 from controller.sample import Health, SensorSample
 from hwio import kernels as kn
 from hwio import rolling
-from hwio.base import BackendCounters, BikeIO
+from hwio.base import BackendCapabilities, BackendCounters, BikeIO
 from hwio.ground import GroundParams
 from hwio.rider import Rider, RiderImpedance, SlalomRider
 from hwio.toddler import ToddlerGrab
@@ -329,6 +329,8 @@ class SimBike(BikeIO):
     """
 
     name = "sim"
+    capabilities = BackendCapabilities(real_hardware=False, sim_knobs=True)
+    """Simulated time (the loop may free-run), with sim knobs (`configure`, `sim_config`)."""
 
     def __init__(self, config: SimConfig | None = None, **knobs: Any) -> None:
         self._lock = threading.Lock()
@@ -469,10 +471,6 @@ class SimBike(BikeIO):
     # --- the seam ------------------------------------------------------------------------
 
     @property
-    def paced_by_simulation(self) -> bool:
-        return True
-
-    @property
     def counters(self) -> BackendCounters:
         st, extra = self._state, self._counters.extra
         extra["ticks"] = int(st[kn.S_TICK])
@@ -592,3 +590,24 @@ class SimBike(BikeIO):
             else:
                 st[kn.S_THETA_H], st[kn.S_OMEGA_H] = theta_h_rad, omega_h_rad_s
                 st[kn.S_THETA_M], st[kn.S_OMEGA_M] = theta_m_rad, omega_m_rad_s
+
+    def rest(self) -> None:
+        """Put the bike at rest where it stands, as a fresh bike starts: the handlebar and the motor
+        at 0 rad and still, the tyre patch untwisted, the lean at the rig's static lean (the rolling
+        bike upright, still, heading 0, at its configured speed, where it is on the ground), no motor
+        torque, no measurement held back by the transport delay; the slalom rider starts afresh (its
+        preview state cleared, its course from where the bike is). Time, the configuration and the
+        rider's profile (a function of time) are kept: a rider whose aim moves moves the bar again."""
+        with self._lock:
+            st, config = self._state, self._config
+            st[kn.S_THETA_H] = st[kn.S_OMEGA_H] = st[kn.S_THETA_M] = st[kn.S_OMEGA_M] = st[kn.S_TWIST] = 0.0
+            st[kn.S_ROLL], st[kn.S_ROLL_RATE] = config.ground.static_roll_rad, 0.0
+            st[kn.S_MOTOR_CMD] = st[kn.S_PREV_VALID] = st[kn.S_RIDER_HELD] = 0.0
+            bike = st[kn.S_ROLLING:kn.S_ROLLING + rolling.STATE_SIZE]
+            x, y = bike[rolling.X], bike[rolling.Y]
+            bike[:] = 0.0
+            if config.rolling:
+                bike[rolling.X], bike[rolling.Y], bike[rolling.SPEED] = x, y, config.ground.speed_m_s
+            st[kn.S_PREVIEW:kn.S_PREVIEW + 4] = 0.0
+            if self._rider.slalom is not None:
+                self._rider_array[kn.SLALOM_X0], self._rider_array[kn.SLALOM_Y0] = x, y

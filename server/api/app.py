@@ -20,8 +20,8 @@ from web.dashboard import router as dashboard_router
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The FastAPI app for `settings` (defaults: environment / POWERSTEER_*).
 
-    A token is generated (and printed to stderr) when one is mandatory (off loopback, or the
-    CAN backend) and none is configured.
+    A token is generated (and printed to stderr) when one is mandatory (off loopback, or real
+    hardware: `hwio.base.BackendCapabilities.real_hardware`) and none is configured.
     """
     settings, generated = resolve_token(settings or Settings())
     if generated:

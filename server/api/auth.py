@@ -5,8 +5,10 @@ laptop's browser opens can send requests to 127.0.0.1.
 
 * **Tokens.** Reads are open. Writes (POST, PATCH, PUT, DELETE) need `Authorization: Bearer
   <token>` when a token is configured, when the server is bound to anything but loopback, and
-  always with the real bike (backend "can"); `resolve_token` then generates one to be printed
-  at start, as Jupyter does. Compared in constant time; never logged, never put in a URL.
+  always on real hardware (a backend whose class declares `real_hardware`, the default of
+  `hwio.base.BackendCapabilities`: the CAN bike, and any backend that does not say it is
+  simulated); `resolve_token` then generates one to be printed at start, as Jupyter does.
+  Compared in constant time; never logged, never put in a URL.
 * **Failed attempts** (`FailedAttempts`) are slowed per attempt, never by locking the client
   out: the right token is checked first and always passes, whatever the client sent before (the
   operator's e-stop must not wait out a mistyped token). A request without a token is no guess
@@ -55,6 +57,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
+from hwio.registry import backend_capabilities
+
 if TYPE_CHECKING:  # type hints only: the e-stop port process imports this module without the settings (and scipy)
     from server.api.settings import Settings
 
@@ -84,8 +88,9 @@ def _is_ip(host: str) -> bool:
 
 def writes_require_token(settings: Settings) -> bool:
     """True when a write must carry the token: a token is set, the server is bound off loopback,
-    or it drives the real bike (a child may be on it: no token-free writes even on loopback)."""
-    return bool(settings.token) or not is_loopback(settings.host) or settings.backend == "can"
+    or it drives real hardware (a child may be on it: no token-free writes even on loopback) —
+    as the backend's class declares it (BackendCapabilities.real_hardware; read before it opens)."""
+    return bool(settings.token) or not is_loopback(settings.host) or backend_capabilities(settings.backend).real_hardware
 
 
 def token_ok(settings: Settings, token: str | None) -> bool:

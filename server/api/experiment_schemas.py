@@ -141,7 +141,7 @@ class ExperimentOut(BaseModel):
     started: str | None = None
     ended: str | None = None
     error: str | None = None
-    recording: dict[str, Any] | None = Field(None, description="rows_offered, rows_written, overflow_count (rows dropped by the recorder queue), events_written, bytes.")
+    recording: dict[str, Any] | None = Field(None, description="rows_offered, rows_written, overflow_count (rows dropped by the recorder queue), rows_lost (rows the loop's telemetry ring overwrote before the server read them), events_written, events_dropped, bytes, error; any drop or loss fails the run.")
     summary: dict[str, Any] | None = Field(None, description="conditions (controller.run_analysis.summarize_run + ranges), verdicts, table, recording totals.")
     files: dict[str, bool] = Field(default_factory=dict, description="Which downloads exist.")
 

@@ -28,6 +28,7 @@ from controller.assist import AssistConfig, AssistMode
 from controller.limiter import LimiterConfig
 from controller.loop import SensorGapPolicy, SupervisionPolicy
 from controller.params import default_params
+from hwio.registry import backend_capabilities
 from hwio.rider import PROFILES
 from server.api.auth import AccessPolicy, FailedAttempts, token_ok, writes_require_token
 from server.api.estop_port import EstopPort, PortRules
@@ -51,23 +52,28 @@ log = logging.getLogger("powersteer")
 DEMO_SIM_MASS_KG = 10.0
 """The simulated demo carries the paper's 10 kg front-seat load (what the controller's model assumes)."""
 
+SETTINGS_OPTIONS: dict[str, Callable[[Settings], dict[str, Any]]] = {
+    "sim": lambda s: {"mass_kg": DEMO_SIM_MASS_KG, "spring": s.spring, "sample_hz": s.sample_hz},
+    "can": lambda s: {"interface": s.can_interface, "channel": s.can_channel, "bitrate": s.can_bitrate},
+}
+"""The constructor options a registered backend takes from the settings (`spring`, `can_*`); a
+"module:Class" backend gets only `backend_options`. Options, not policy: what a backend is
+comes from its class (`hwio.registry.backend_capabilities`)."""
+
 
 def loop_options(settings: Settings) -> LoopOptions:
     """How to run the loop process for `settings`: the backend and its options, timing, supervision."""
-    if settings.backend == "sim":
-        options: dict[str, Any] = {"mass_kg": DEMO_SIM_MASS_KG, "spring": settings.spring, "sample_hz": settings.sample_hz}
-    elif settings.backend == "can":
-        options = {"interface": settings.can_interface, "channel": settings.can_channel, "bitrate": settings.can_bitrate}
-    else:
-        options = {}
+    from_settings = SETTINGS_OPTIONS.get(settings.backend)
+    options = from_settings(settings) if from_settings is not None else {}
     options.update(settings.backend_options)
     return LoopOptions(
         backend=settings.backend, backend_options=options, sample_hz=settings.sample_hz, free_run=settings.free_run,
         watchdog_s=settings.watchdog_s, heartbeat_timeout_s=settings.heartbeat_timeout_s,
         supervision=SupervisionPolicy(settings.supervisor_ramp_s, settings.supervisor_latch_s),
         gap_policy=SensorGapPolicy(settings.sensor_gap_hold_s, settings.sensor_gap_latch_s),
-        # a real bike never starts assisting by itself: the operator resets when the rider is ready
-        start_in_safe_state=settings.start_in_safe_state or settings.backend == "can", rt_priority=settings.rt_priority, cpu=settings.loop_cpu,
+        # real hardware never starts assisting by itself: the operator resets when the rider is ready
+        start_in_safe_state=settings.start_in_safe_state or backend_capabilities(settings.backend).real_hardware,
+        rt_priority=settings.rt_priority, cpu=settings.loop_cpu,
         lock_memory=settings.lock_memory, gc_mode=settings.loop_gc, spin_s=settings.loop_spin_us * 1e-6,
         layout=ShmLayout(telemetry_rows=settings.telemetry_capacity),
     )
@@ -197,8 +203,10 @@ def make_lifespan(settings: Settings) -> Callable[[FastAPI], Any]:
         lease = LiveLoopLease()  # one live run at a time, experiment or identification
         identification = IdentificationManager(loop, pump, pool, data_dir, lease)
         app.state.identification_lookup = identification.lookup  # POST /api/parameter-sets from_identification
+        # a backend with a frame tap fills the frame ring: a live run writes it to can.asc
+        can_log = backend_capabilities(settings.backend).frame_tap
         experiments = ExperimentManager(loop, pump, data_dir, pool=pool, lease=lease,
-                                        can_channel=settings.can_channel if settings.backend == "can" else None)
+                                        can_channel=settings.can_channel if can_log else None)
         sweeps = SweepManager(loop, pool, data_dir) if pool is not None else None
         captures = None
         if settings.captures_enabled:

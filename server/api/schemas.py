@@ -215,9 +215,21 @@ class SafetyOut(BaseModel):
     sent_mono_s: float | None = Field(None, description="E-stop only: when the server sent it to the loop process, on the same clock, s.")
 
 
+class SimRestOut(BaseModel):
+    """The safe state after POST /api/sim/rest: latched (cause estop, unless an earlier cause of this latch comes first)."""
+
+    safe_state: bool = Field(description="Latched in the safe state (true: only POST /api/reset leaves it).")
+    cause: str | None = Field(description="First cause of the current latch: estop, with the detail below, unless the loop was latched already.")
+    detail: str = Field(description='Human-readable detail of the cause ("the simulated bike put at rest by POST /api/sim/rest").')
+    since: float | None = Field(description="Wall-clock time of entry, s since the epoch.")
+    entries: dict[str, int] = Field(description="Entries per cause since start.")
+    applied_at_tick: int = Field(description="The loop tick it took effect at: applied just before it, so that tick's "
+                                 "telemetry row is the first of the bike at rest.")
+
+
 class EventOut(BaseModel):
     t: float = Field(description="Wall-clock time, s since the epoch.")
-    kind: str = Field(description="safe_state_entered, safe_state_cause, safe_state_reset, sensor_gap, config_changed, config_forced, sim_changed, loop_started, loop_died, loop_restarted, estop_port_started, estop_port_died, guard_worker_died, write (an accepted write: the audit), …")
+    kind: str = Field(description="safe_state_entered, safe_state_cause, safe_state_reset, sensor_gap, config_changed, config_forced, sim_changed, sim_rest, loop_started, loop_died, loop_restarted, estop_port_started, estop_port_died, guard_worker_died, write (an accepted write: the audit), …")
     cause: str
     detail: str
     sample_t_s: float | None = Field(None, description="Backend time of the sample, s.")
@@ -274,6 +286,10 @@ class StatusOut(BaseModel):
     nonfinite_resets: int
     saturated_ticks: int = Field(description="Ticks where the limiter changed the law's command.")
     sim_missed_periods: dict[str, int] | None = Field(None, description="Simulated bike: periods the loop missed (overruns) and caught up, its ticks run late back to back (caught_up), and those of stalls beyond 4 periods (SensorGapPolicy.hold_s) that were skipped, lost to the bike's time (dropped).")
+    bicycle_law: dict[str, Any] | None = Field(None, description='With assist_mode "bicycle": blend (0 the standstill law … '
+                                               "1 the bicycle law), load_kg (the seat's load it uses: estimated or "
+                                               "configured), speed_m_s, observing (its observer has the inputs it needs); "
+                                               "null with another law.")
     backend_counters: dict[str, Any]
     last_unusable_detail: str
     heartbeat: HeartbeatOut

@@ -17,6 +17,8 @@ from server.loop.client import LoopClient
 from server.recording.capture import CaptureBuffer
 
 TRIGGER_KINDS = frozenset({"safe_state_entered", "loop_died"})
+UNCAPTURED_CAUSES = frozenset({"sim_rest"})
+"""Safe-state causes that are no incident: the simulated bike put at rest on purpose (test fixtures do it often)."""
 """Event kinds that save a capture (every fault enters the safe state, so this covers faults)."""
 
 
@@ -57,7 +59,7 @@ class CaptureService:
         return t if t == t else 0.0
 
     def _on_notice(self, kind: str, payload: dict[str, Any]) -> None:
-        if kind == "event" and payload.get("kind") in TRIGGER_KINDS:
+        if kind == "event" and payload.get("kind") in TRIGGER_KINDS and payload.get("cause") not in UNCAPTURED_CAUSES:
             t = payload.get("sample_t_s")
             post = 0.0 if payload.get("kind") == "loop_died" else self.post_s  # a dead loop writes no more rows
             self.buffer.trigger(t if isinstance(t, float) else self._latest_t(), f"{payload.get('kind')}-{payload.get('cause')}", post)

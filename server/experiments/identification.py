@@ -75,6 +75,13 @@ class TestRun:
     rows: np.ndarray
     stopped: str | None
     """Why the loop stopped the test (its limits, a fault), or None."""
+    lost: tuple[tuple[float, int], ...] = ()
+    """Holes in `rows` (live runs): (t_s of the first row after the hole, NaN at the end; ticks lost)
+    for each block of ticks the loop's telemetry ring overwrote before the server read it."""
+
+    @property
+    def lost_rows(self) -> int:
+        return sum(n for _, n in self.lost)
 
 
 def _recording(rows: np.ndarray, sample_hz: float) -> Recording:
@@ -166,11 +173,15 @@ def write_outputs(run_dir: Path, metadata: dict[str, Any], tests: list[TestRun],
     parts, offset = [], 0.0
     for test in tests:
         rows = test.rows.copy()
-        rows[:, _T] += offset - rows[0, _T]
+        shift = offset - rows[0, _T]
+        rows[:, _T] += shift
         start = {"t_s": offset, "kind": "identification_test", "cause": test.kind, "detail": json.dumps(test.protocol, default=str)}
         events = [start] + ([{"t_s": float(rows[-1, _T]), "kind": "identification_stopped", "cause": test.kind, "detail": test.stopped}]
                             if test.stopped else [])
-        parts.append(RunPart(rows, events))
+        events += [{"t_s": float(rows[-1, _T]) if t != t else max(t + shift, offset), "kind": "telemetry_lost", "cause": "ring",
+                    "detail": f"{n} ticks of the {test.kind} test were overwritten in the loop's ring before they were recorded"}
+                   for t, n in test.lost]
+        parts.append(RunPart(rows, events, rows_lost=test.lost_rows))
         offset = float(rows[-1, _T]) + 1.0 / sample_hz
     write_run(run_dir, metadata, parts)
     by_kind = {f.kind: f for f in fits}
@@ -373,10 +384,14 @@ class IdentificationManager:
                 run.protocols.append(protocol.as_dict())
                 run.current = kd
                 test = self._live_test(run, buffer, kd, protocol)
-                fitted = None if test.stopped else fit(kd, test.rows, 1.0 / loop.period_s, k, protocol)
+                fitted = None if test.stopped or test.lost else fit(kd, test.rows, 1.0 / loop.period_s, k, protocol)
                 results.append((test, fitted))
                 if test.stopped:
                     raise RuntimeError(f"the {kd} test was stopped: {test.stopped}")
+                if test.lost:  # a test with a hole in its recording is no measurement
+                    raise RuntimeError(f"the {kd} test lost {test.lost_rows} ticks: the loop's telemetry ring overwrote "
+                                       "them before the server read them (the server's reader stalled for longer than "
+                                       "the ring holds, telemetry_capacity; see the telemetry_lost events in the recording)")
                 if kd == "spring" and fitted is not None:
                     k = fitted.parameters["k_nm_per_rad"]
                 run.progress = 0.9 * (i + 1) / len(kinds)
@@ -425,9 +440,12 @@ class IdentificationManager:
             time.sleep(0.01)
         loop.set_excitation(None)
         self.pump.pump()
-        rows = buffer.rows[start_index:buffer.count]
+        end_index = buffer.count
+        rows = buffer.rows[start_index:end_index]
         rows = rows[(rows[:, _T] >= t0) & (rows[:, _T] < end_t)]
-        return TestRun(kind, protocol.as_dict(), rows.copy(), stopped)
+        lost = tuple((float(buffer.rows[at, _T]) if at < end_index else float("nan"), n)
+                     for at, n in buffer.losses if at >= start_index)
+        return TestRun(kind, protocol.as_dict(), rows.copy(), stopped, lost)
 
     def _finish(self, run: IdentificationRun, results: list[tuple[TestRun, FitResult | None]]) -> None:
         run.tests = [t for t, _ in results]

@@ -34,8 +34,7 @@ from server.errors import Refused
 from server.experiments.analysis import comparison_png, condition_summary, frequency_response_result, verdicts
 from server.experiments.can_log import CanFrameLog
 from server.experiments.runs import FRF_FILE, PNG_FILE, ExperimentRun, recording_stats, table_row
-from controller.parameter_sets import from_plant
-from server.loop.changes import CONFIG_FIELDS, PARAMETER_SET, running_set_name
+from server.loop.changes import CONFIG_FIELDS, PARAMETER_SET
 from server.loop.client import LoopClient
 from server.loop.pump import TelemetryPump
 from server.recording.recorder import Recorder
@@ -48,15 +47,13 @@ RESTORE_KEYS = tuple(k for k in CONFIG_FIELDS if k != "sample_hz")
 
 def restore_changes(loop: LoopClient, prev_config: dict[str, Any]) -> dict[str, Any]:
     """The change that puts back `prev_config` (a GET /api/config body taken before a run) and the
-    model running now (call it before the run changes anything). A named model (a parameter set, Table I) is put back as that set, so a run
-    that switched springs does not leave an identified bike's model with spring A's k; a set's own
-    spring shows as "custom", which is not a field that can be sent, so the set carries its k."""
-    changes = {k: prev_config[k] for k in RESTORE_KEYS if k in prev_config}
-    if changes.get("spring") not in ("A", "B"):
-        changes.pop("spring", None)
-    plant = loop.current_configs()[0].plant
-    name = running_set_name(plant)
-    return changes if name is None else {**changes, PARAMETER_SET: from_plant(name, plant)}
+    model running now (call it before the run changes anything): every settable field, and the model
+    itself as it is — its seven values, and its name if it has one (a parameter set, Table I), else
+    none (a set edited by a spring change, `parameter_set` null) — so a run that switched springs
+    leaves neither an identified bike's model with spring A's k nor an edited model with a set's
+    name. The model carries its k, so `spring` is not sent; the target is put back by its fields."""
+    changes = {k: prev_config[k] for k in RESTORE_KEYS if k in prev_config and k != "spring"}
+    return {**changes, PARAMETER_SET: loop.current_configs()[0].plant}
 _N = len(FIELDS)
 _T = FIELDS.index("t_s")
 
@@ -65,7 +62,8 @@ class RowBuffer:
     """Every tick of a run in memory (preallocated numpy rows), filled by the telemetry pump.
 
     Past `capacity` rows are counted in `dropped`, never stored; rows the loop's ring lost
-    before the pump read them are counted in `lost`. Readers look at `rows[:count]`.
+    before the pump read them are counted in `lost_rows`, each hole in `losses` as (the buffer
+    position of the first row after it, rows lost). Readers look at `rows[:count]`.
     """
 
     def __init__(self, capacity: int) -> None:
@@ -74,6 +72,7 @@ class RowBuffer:
         self.count = 0
         self.dropped = 0
         self.lost_rows = 0
+        self.losses: list[tuple[int, int]] = []
 
     def offer_rows(self, rows: np.ndarray, first_index: int) -> None:
         """Store a block of ticks ((n, len(FIELDS)), FIELDS order). The pump's call."""
@@ -83,7 +82,9 @@ class RowBuffer:
         self.dropped += len(rows) - n
 
     def lost(self, n_rows: int, at_index: int) -> None:
+        """The pump's call: `n_rows` ticks before ring index `at_index` were overwritten unread."""
         self.lost_rows += n_rows
+        self.losses.append((self.count, n_rows))
 
     def latest_t_s(self) -> float | None:
         """Backend time of the newest stored row, s (None before the first)."""
@@ -354,8 +355,9 @@ def sim_base(snapshot: dict[str, Any]) -> dict[str, Any]:
 
 
 def close_recorder(run: ExperimentRun) -> bool:
-    """Close the run's recorder; True when the recording failed (an error while writing or closing, or
-    ticks or events dropped because the writer fell behind)."""
+    """Close the run's recorder; True when the recording failed (an error while writing or closing,
+    ticks or events dropped because the writer fell behind, or ticks the loop's telemetry ring
+    overwrote before the pump read them)."""
     rec = run.recorder
     if rec is None:
         return False
@@ -371,6 +373,11 @@ def close_recorder(run: ExperimentRun) -> bool:
     if st.overflow_count or st.events_dropped:  # the file misses ticks: not a complete recording
         run.add_error(f"recording: {st.overflow_count} ticks and {st.events_dropped} events dropped "
                       "(the writer fell behind; see the recorder_overflow events in the file)")
+        return True
+    if st.rows_lost:  # a hole in the file: not a complete recording either
+        run.add_error(f"recording: {st.rows_lost} ticks lost: the loop's telemetry ring overwrote them before the "
+                      "server read them (the server's reader stalled for longer than the ring holds, "
+                      "telemetry_capacity; see the telemetry_lost events in the file)")
         return True
     return False
 

@@ -15,12 +15,15 @@ spec, so the rows equal those of the same request over REST. Five rows:
 
 It prints the paper's ranges beside the simulated ones with a verdict per condition, the guard's
 verdict and how each run ended, and writes the run (MCAP, CSV, comparison.png, experiment.json)
-under --out/<run id>/.
+under --out/<run id>/. Then the slalom at 3 and 5 m/s with 10 kg (`server.experiments.slalom_study`):
+the unloaded and the loaded bike with the assist off, the bicycle law without a torque sensor, the
+torque-sensor law K_p = 1, and the share of the toddler's extra rider torque each law removes.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import secrets
 from datetime import datetime, timezone
 from pathlib import Path
@@ -91,10 +94,39 @@ def run_report(duration_s: float = 12.0, out: Path = DEFAULT_OUT, seed: int = 0,
         pool.close()
     body = run.status_dict()
     body["guard"] = [{"stable": v.stable, "describe": v.describe()} for v in verdicts]
+    body["slalom"] = [_slalom_row(speed) for speed in SLALOM_SPEEDS_M_S]
     if body["status"] == "done":
         png = run.run_dir / "comparison.png"
         (Path(out) / "comparison.png").write_bytes(png.read_bytes())
     return body
+
+
+SLALOM_SPEEDS_M_S = (3.0, 5.0)
+SLALOM_LOAD_KG = 10.0
+
+
+def _slalom_row(speed_m_s: float) -> dict[str, Any]:
+    """One speed of the report's slalom table (plain data for the JSON body)."""
+    from server.experiments.slalom_study import study_row
+
+    row = study_row(speed_m_s, SLALOM_LOAD_KG)
+    bikes = {name: dataclasses.asdict(row[name]) for name in ("unloaded", "loaded", "bicycle", "sensor")}
+    return {"speed_m_s": speed_m_s, "mass_kg": SLALOM_LOAD_KG, **bikes,
+            "bicycle_removed": row["bicycle_removed"], "sensor_removed": row["sensor_removed"]}
+
+
+def format_slalom(rows: list[dict[str, Any]]) -> list[str]:
+    """The slalom table's lines: rider-torque RMS (N·m) of the four bikes and the share each law removes."""
+    lines = ["", f"slalom, {SLALOM_LOAD_KG:g} kg, rider torque RMS N·m: {'speed':>6} {'unloaded':>9} {'loaded':>8} "
+             f"{'bicycle law (no sensor)':>24} {'torque sensor K_p 1':>20}"]
+    for r in rows:
+        def cell(bike: dict[str, Any], removed: float | None = None) -> str:
+            text = f"{bike['rider_torque_rms_nm']:.2f}" + (" safe state" if bike["safe_state_entered"] else "")
+            return text + (f" ({100 * removed:.0f} % removed)" if removed is not None else "")
+        lines.append(f"{'':<41}{r['speed_m_s']:>4g} m/s {cell(r['unloaded']):>9} {cell(r['loaded']):>8} "
+                     f"{cell(r['bicycle'], r['bicycle_removed']):>24} {cell(r['sensor'], r['sensor_removed']):>20}")
+    lines.append("(each a fresh rolling bike through the batch engine; 'removed': of the toddler's extra torque, loaded − unloaded)")
+    return lines
 
 
 def _ended(c: dict[str, Any]) -> str:
@@ -140,6 +172,8 @@ def format_report(body: dict[str, Any]) -> str:
               "seed), the rider holding the bar 1.5 s, the law on 0.4 s before the rider starts, 2 s settle not analysed;",
               "limiter |T_M| ≤ 5 N·m, 200 N·m/s (server defaults). guard: the stability guard of PATCH /api/config",
               "(REFUSED rows are run anyway, forced, to show what the guard protects from)."]
+    if body.get("slalom"):
+        lines += format_slalom(body["slalom"])
     return "\n".join(lines)
 
 

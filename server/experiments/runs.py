@@ -216,5 +216,5 @@ def recording_stats(rec: Recorder | None) -> dict[str, Any] | None:
         return None
     st = rec.stats
     return {"rows_offered": st.rows_offered, "rows_written": st.rows_written, "overflow_count": st.overflow_count,
-            "events_written": st.events_written, "events_dropped": st.events_dropped, "bytes": st.bytes,
+            "rows_lost": st.rows_lost, "events_written": st.events_written, "events_dropped": st.events_dropped, "bytes": st.bytes,
             "error": st.error}

@@ -52,7 +52,9 @@ CONFIG_FIELDS: tuple[str, ...] = (
 PARAMETER_SET = "parameter_set"
 """A change may also carry this: the parameter set (`controller.parameter_sets`) the controller's
 model switches to, as a name (resolved by `build_config`'s `resolve_set`, i.e. the server's
-parameter-set store) or as a `ParameterSet` already resolved. Not in CONFIG_FIELDS: a name means
+parameter-set store) or as a `ParameterSet` already resolved; or, from the server's own code only, a
+`PlantParams`: a model taken as it is (a run putting back the model of before it, named or edited:
+its values, its name if it had one, the target untouched). Not in CONFIG_FIELDS: a name means
 nothing without the store, so it is not a field that can be sent back from the GET body as is."""
 
 SetResolver = Callable[[str], ParameterSet]
@@ -159,7 +161,9 @@ def build_config(base: AssistConfig, limits: LimiterConfig, changes: dict[str, A
     lim_kw: dict[str, Any] = {}
     cfg = base
     if PARAMETER_SET in changes:
-        cfg = with_parameter_set(cfg, resolve_parameter_set(changes[PARAMETER_SET], resolve_set))
+        model = changes[PARAMETER_SET]
+        cfg = replace(cfg, plant=model) if isinstance(model, PlantParams) else \
+            with_parameter_set(cfg, resolve_parameter_set(model, resolve_set))
     for key, value in changes.items():  # PARAMETER_SET is applied above and matches no branch here
         if key == "spring":
             cfg = cfg.with_spring(_choice(key, value, _SPRINGS))

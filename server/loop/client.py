@@ -753,6 +753,21 @@ class LoopClient:
         self._notify_q.put(("sim", dict(snap)))
         return snap
 
+    def rest_sim(self, who: str = "request") -> dict[str, Any]:
+        """The simulated bike at rest, latched in the safe state (messages.SimRest, LoopEngine.rest_sim):
+        the safety state after it, with the tick it took effect at (`applied_at_tick`).
+
+        Raises NotAvailable (no simulated bike), LoopUnavailable (not taken before its deadline:
+        nothing changed), Busy (other changes ahead of it for CHANGE_QUEUE_S: nothing changed).
+        """
+        if self._sim_snap is None:
+            raise NotAvailable(f"backend {self.backend_name!r} has no simulated bike to put at rest")
+        with self._queued_change():
+            ack = self._submit(m.SimRest(f"the simulated bike put at rest by {who}"))
+        self.events.add("sim_rest", who, f"at tick {ack.tick}: the simulated bike at rest, latched in the safe state")
+        self._wait_ticks(2, after=ack.tick)  # GET /api/state shows a row of the bike at rest
+        return {**ack.result, "applied_at_tick": ack.tick}
+
     @property
     def sim_config(self) -> Any:
         """The simulated bike's config object as last acknowledged (None without sim knobs)."""
@@ -910,6 +925,7 @@ class LoopClient:
             "nonfinite_resets": loop.get("nonfinite_resets", 0),
             "saturated_ticks": loop.get("saturated_ticks", 0),
             "sim_missed_periods": loop.get("sim_missed_periods"),
+            "bicycle_law": loop.get("bicycle_law"),
             "backend_counters": loop.get("backend_counters", {}),
             "last_unusable_detail": loop.get("last_unusable_detail", ""),
             "heartbeat": {"required": self.options.heartbeat_timeout_s is not None,

@@ -53,7 +53,8 @@ class LoopEngine:
         self.core = core
         self.shm = shm
         self.period_s = 1.0 / sample_hz
-        self.paced_by_simulation = backend.paced_by_simulation
+        self.paced_by_simulation = not backend.capabilities.real_hardware
+        """A simulated bike (BackendCapabilities.real_hardware False): simulated time."""
         self.free_run = bool(free_run and self.paced_by_simulation)
         self.free_until_t_s: float | None = None
         self.free_run_stopped_at_t_s: float | None = None
@@ -171,11 +172,12 @@ class LoopEngine:
             core.apply(body.config, body.limits)
             result: Any = None
         elif isinstance(body, m.SimChange):
-            configure = getattr(self.backend, "configure", None)
-            if configure is None:
+            if not self.backend.capabilities.sim_knobs:
                 raise ValueError(f"backend {self.backend.name!r} has no simulation knobs")
-            configure(**dict(body.changes))
+            self.backend.configure(**dict(body.changes))
             result = self.sim_config()
+        elif isinstance(body, m.SimRest):
+            result = self.rest_sim(body.detail)
         elif isinstance(body, m.Estop):
             core.estop(body.cause)
             result = core.safety.as_dict()
@@ -197,6 +199,29 @@ class LoopEngine:
         self._dirty = True
         return result
 
+    def rest_sim(self, detail: str) -> Any:
+        """The simulated bike at rest, latched in the safe state (messages.SimRest); the safety state.
+
+        In this order, between two ticks: the safe state latched with its torque cut, as an
+        e-stop's (cause sim_rest, `detail`), and 0 N·m written to the drive now; an injected test
+        torque ended; the bike at rest (`SimBike.rest`); the controller's filters settled at that
+        state (θ_H = 0 rad, T_M = 0 N·m), the limiter at 0 N·m, the oscillation monitor reset.
+        ValueError (nothing changed) for a backend that is no simulated bike (`capabilities.sim_knobs`)
+        or does not implement `rest()` (SimBike does)."""
+        backend = self.backend
+        if not backend.capabilities.sim_knobs or type(backend).rest is BikeIO.rest:
+            raise ValueError(f"backend {backend.name!r} has no simulated bike to put at rest")
+        core = self.core
+        core.cut(SafeCause.SIM_REST, detail)
+        self.write_zero()
+        self._injection = None
+        backend.rest()
+        core.controller.settle(0.0, 0.0)
+        core.limiter.reset()
+        if core.monitor is not None:
+            core.monitor.reset()
+        return core.safety.as_dict()
+
     def _inject(self, inj: Injection, sample: SensorSample) -> float:
         """This tick's injected torque, N·m; past its limits the safe state (the injection ends)."""
         torque = inj.torque_nm(sample)
@@ -215,9 +240,7 @@ class LoopEngine:
 
     def sim_config(self) -> Any:
         """The backend's simulation config object (None without sim knobs)."""
-        if not hasattr(self.backend, "configure"):
-            return None
-        return getattr(self.backend, "sim_config", None)
+        return self.backend.sim_config if self.backend.capabilities.sim_knobs else None
 
     def record(self, kind: str, cause: str, detail: str) -> None:
         """An event from the process (scheduling refused, a command that failed, …)."""
@@ -246,6 +269,7 @@ class LoopEngine:
             "nonfinite_resets": core.nonfinite_resets,
             "saturated_ticks": core.saturated_ticks,
             "sim_missed_periods": {"caught_up": self.caught_up_periods, "dropped": self.dropped_periods},
+            "bicycle_law": core.controller.bicycle_state if core.controller.bicycle_arrays is not None else None,
             "backend_counters": counters,
             "last_unusable_detail": self.last_unusable_detail,
             "loop_error": self.loop_error,

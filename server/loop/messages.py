@@ -39,6 +39,16 @@ class SimChange:
 
 
 @dataclass(frozen=True)
+class SimRest:
+    """The simulated bike at rest, latched in the safe state (simulated bike only): the loop latches
+    the safe state first, its torque cut to 0 N·m at once (as an e-stop's; cause "estop" with
+    `detail`), then puts the bike at rest (`SimBike.rest`) and settles the controller's filters
+    and resets the oscillation monitor at that state. Acknowledged with the safety state."""
+
+    detail: str
+
+
+@dataclass(frozen=True)
 class Estop:
     cause: str
 
@@ -92,7 +102,7 @@ class Stop:
     reason: str = "server shutdown"
 
 
-Body = ApplyConfig | SimChange | Estop | Reset | TimingReset | SetFreeRun | SetExcitation
+Body = ApplyConfig | SimChange | SimRest | Estop | Reset | TimingReset | SetFreeRun | SetExcitation
 
 
 @dataclass(frozen=True)
@@ -111,7 +121,7 @@ class Ack:
             nothing changed), "invalid" (the backend refused the value: nothing changed) or
             "failed" (an unexpected error).
         result: what the change returns (the new sim config for SimChange, the safety state
-            for Estop/Reset, …).
+            for Estop/SimRest, …).
     """
 
     seq: int

@@ -45,7 +45,7 @@ from typing import Any
 from controller.assist import PreparedConfig
 from controller.limiter import LimiterConfig
 from controller.loop import LoopCore, SafeCause, SensorGapPolicy, SupervisionPolicy
-from hwio.registry import open_backend
+from hwio.registry import backend_class
 from server.loop import estop_wire
 from server.loop import messages as m
 from server.loop import shm as shm_words
@@ -120,7 +120,7 @@ class LoopSpec:
 
 
 def frame_tap(shm: LoopShm) -> Any:
-    """A CanBike frame tap that copies each frame into the shared frame ring."""
+    """A frame tap (BackendCapabilities.frame_tap) that copies each frame into the shared frame ring."""
     frames = shm.frames
 
     def tap(msg: Any, is_tx: bool) -> None:
@@ -137,10 +137,11 @@ def run(spec: LoopSpec, conn: Connection) -> None:
     scheduling = configure_scheduling(spec.rt_priority, spec.cpu, spec.lock_memory)
     shm = LoopShm.attach(spec.shm_name, spec.shm_layout, 1.0 / spec.sample_hz)
     options = dict(spec.backend_options)
-    if spec.backend == "can":
-        options["frame_tap"] = frame_tap(shm)
     try:
-        backend = open_backend(spec.backend, **options)
+        cls = backend_class(spec.backend)
+        if cls.capabilities.frame_tap:
+            options["frame_tap"] = frame_tap(shm)
+        backend = cls(**options)
     except Exception as exc:  # noqa: BLE001 - reported to the server, which refuses to start
         conn.send(m.Failed(f"{type(exc).__name__}: {exc}"))
         shm.close()
@@ -149,7 +150,7 @@ def run(spec: LoopSpec, conn: Connection) -> None:
     core = LoopCore(
         spec.config, spec.limits,
         # sim time does not run while the loop stalls, so the tick-gap watchdog guards real hardware only
-        watchdog_s=None if backend.paced_by_simulation else spec.watchdog_s,
+        watchdog_s=spec.watchdog_s if backend.capabilities.real_hardware else None,
         heartbeat_timeout_s=spec.heartbeat_timeout_s,
         supervision=spec.supervision,
         gap_policy=spec.gap_policy,
@@ -305,7 +306,7 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
     core, backend, timing = engine.core, engine.backend, engine.shm.timing
     period = 1.0 / spec.sample_hz
     perf = time.perf_counter
-    frames = backend.paces_loop
+    frames = backend.capabilities.paced_by_sensor_cycle
     sup = _Supervision(spec, conn, engine)
 
     def make_pacer() -> Any:
@@ -345,7 +346,7 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
         sample, error = engine.read()
         woken = perf() if frames else start
         gap = (woken - prev_start) if (prev_start is not None and not free) else None
-        cycles = getattr(backend, "cycles_last_read", 1) if frames else 1
+        cycles = backend.cycles_last_read if frames else 1
         # the time the previous command was held: a frame-paced bike says how many cycles; clock-paced
         # real hardware held it over the skipped cycles too; a simulated bike advanced one period
         dt = period * (max(cycles, 1) if frames else 1 + (0 if engine.paced_by_simulation else skipped))

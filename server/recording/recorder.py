@@ -3,8 +3,8 @@
 The telemetry pump (server/loop/pump.py) reads the loop's shared ring and calls
 `Recorder.offer_rows` with each new block; `offer` appends a row to a bounded deque (no
 lock, no I/O) or, when the deque is full, drops the row and counts it in `overflow_count`.
-Ticks the ring overwrote before the pump read them arrive as `lost` and become an event in
-the file. The writer thread wakes every
+Ticks the ring overwrote before the pump read them arrive as `lost`, are counted in
+`rows_lost` and become a ``telemetry_lost`` event in the file. The writer thread wakes every
 `poll_s`, writes what is queued to the MCAP file and the CSV, and every `flush_interval_s`
 closes the MCAP chunk and flushes both files, so a killed process loses at most that much.
 Drops are never silent: each flush that sees new drops writes a ``recorder_overflow`` event,
@@ -64,6 +64,9 @@ class RecorderStats:
     """Rows that had reached the OS at the last flush (what a process kill cannot lose)."""
     overflow_count: int
     """Rows dropped because the queue was full (= offered − written once closed)."""
+    rows_lost: int
+    """Ticks the loop's telemetry ring overwrote before the pump read them (never offered: a hole in
+    the file, marked by ``telemetry_lost`` events)."""
     events_written: int
     events_dropped: int
     """Events refused because the event queue was full."""
@@ -124,6 +127,7 @@ class Recorder:
         self._rows: deque[tuple[float, ...]] = deque()
         self.overflow_count = 0
         self.rows_offered = 0
+        self.rows_lost = 0
         self._last_t_s = float("nan")
         self._closed = False
         # Other threads (events, configs) share a second deque: ("event"|"config", payload).
@@ -154,7 +158,10 @@ class Recorder:
         return taken
 
     def lost(self, n_rows: int, at_index: int) -> None:
-        """The loop's ring overwrote `n_rows` ticks before they reached this recorder: say so in the file."""
+        """The loop's ring overwrote `n_rows` ticks before they reached this recorder: count them, say so in the file."""
+        if self._closed:
+            return
+        self.rows_lost += n_rows
         self.event(None, "telemetry_lost", "ring",
                    f"{n_rows} ticks (from tick {at_index - n_rows}) were overwritten in the loop's ring before they were recorded")
 
@@ -246,6 +253,7 @@ class Recorder:
             rows_written=self._rows_written,
             rows_flushed=self._rows_flushed,
             overflow_count=self.overflow_count,
+            rows_lost=self.rows_lost,
             events_written=self._events_written,
             events_dropped=self.events_dropped,
             bad_rows=self.bad_rows,
@@ -344,6 +352,7 @@ class Recorder:
             "rows_offered": self.rows_offered,
             "rows_written": self._rows_written,
             "overflow_count": self.overflow_count,
+            "rows_lost": self.rows_lost,
             "events_dropped": self.events_dropped,
             "bad_rows": self.bad_rows,
         }

@@ -34,11 +34,14 @@ class RunPart:
         rows: ticks, (n, len(FIELDS)).
         events: {"t_s", "kind", "cause", "detail", "wall_time_s"?} in time order.
         configs: (t_s, configuration dict) in force from t_s on.
+        rows_lost: ticks missing from `rows` (a live identification's rows the telemetry ring
+            overwrote before they were read; each hole marked by a ``telemetry_lost`` event).
     """
 
     rows: np.ndarray
     events: Sequence[dict[str, Any]] = ()
     configs: Sequence[tuple[float, dict[str, Any]]] = field(default_factory=tuple)
+    rows_lost: int = 0
 
 
 @dataclass(frozen=True)
@@ -48,10 +51,11 @@ class RunFileStats:
     rows_written: int
     events_written: int
     bytes: int
+    rows_lost: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {"rows_offered": self.rows_written, "rows_written": self.rows_written, "overflow_count": 0,
-                "events_written": self.events_written, "events_dropped": 0, "bytes": self.bytes, "error": None}
+                "rows_lost": self.rows_lost, "events_written": self.events_written, "events_dropped": 0, "bytes": self.bytes, "error": None}
 
 
 def write_run(run_dir: Path, metadata: dict[str, Any], parts: Sequence[RunPart], *,
@@ -85,7 +89,8 @@ def write_run(run_dir: Path, metadata: dict[str, Any], parts: Sequence[RunPart],
             rows += block.shape[0]
             last_t = float(block[-1, 0])
         mcap.flush()
-    totals = {"rows_offered": rows, "rows_written": rows, "overflow_count": 0, "events_dropped": 0, "bad_rows": 0}
+    lost = sum(part.rows_lost for part in parts)
+    totals = {"rows_offered": rows, "rows_written": rows, "overflow_count": 0, "rows_lost": lost, "events_dropped": 0, "bad_rows": 0}
     mcap.event(last_t, "recorder_closed", "close", json.dumps(totals, sort_keys=True), time.time())
     events += 1
     mcap.metadata(SUMMARY_METADATA_NAME, {**totals, "end_wall_time_s": time.time()})
@@ -93,4 +98,4 @@ def write_run(run_dir: Path, metadata: dict[str, Any], parts: Sequence[RunPart],
     if csv is not None:
         csv.close()
     size = (run_dir / MCAP_NAME).stat().st_size + ((run_dir / CSV_NAME).stat().st_size if write_csv else 0)
-    return RunFileStats(rows, events, size)
+    return RunFileStats(rows, events, size, lost)

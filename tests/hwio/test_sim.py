@@ -24,7 +24,7 @@ IDEAL_SENSORS = {"torque_noise_nm": 0.0, "torque_offset_nm": 0.0, "encoder_count
 
 def test_registry_opens_sim_and_time_advances_one_period_per_read() -> None:
     with open_backend("sim", mass_kg=10.0) as bike:
-        assert bike.paced_by_simulation
+        assert not bike.capabilities.real_hardware  # simulated time
         times = [bike.read().t_s for _ in range(4)]
     assert times == pytest.approx([0.0, 0.001, 0.002, 0.003], abs=1e-12)
 
@@ -175,6 +175,10 @@ def test_configure_validates_and_applies_between_ticks() -> None:
         ({"torque_noise_nm": -0.1}, "torque_noise_nm"),
         ({"warp_drive": 1}, "unknown simulation knob"),
         ({"sample_hz": 500.0}, "sample_hz"),
+        # ground knobs that changed nothing are gone (issue 25): the rolling bike has its own geometry
+        ({"ground": {"wheelbase_m": 1.2}}, "unknown ground knob 'wheelbase_m'"),
+        ({"steering_axis_tilt_deg": 10.0}, "unknown simulation knob 'steering_axis_tilt_deg'"),
+        ({"ground": {"scrub_speed_ref_m_s": 1.0}}, "unknown ground knob 'scrub_speed_ref_m_s'"),
     ]:
         with pytest.raises(ValueError, match=match):
             bike.configure(**bad)
@@ -277,3 +281,34 @@ def test_a_non_finite_state_is_reported_implausible_not_raised() -> None:
     bike.set_state(theta_h_rad=float("nan"))
     sample = bike.read()
     assert sample.health == Health.IMPLAUSIBLE and not sample.usable and "not finite" in sample.detail
+
+
+def test_rest_puts_the_rig_at_rest_where_it_stands_and_keeps_time_configuration_and_profile() -> None:
+    """SimBike.rest (POST /api/sim/rest): bar and motor at 0 rad and still, the patch untwisted, the
+    rig's static lean, no torque, nothing held back by the transport delay; time and knobs kept."""
+    bike = SimBike(mass_kg=10.0, rider_profile="sine", transport_delay_samples=1, static_roll_rad=0.1)
+    for _ in range(700):
+        bike.read()
+        bike.write(2.0)
+    before = bike.truth
+    assert abs(before.theta_h_rad) > 0.05 and before.tyre_twist_rad != 0.0 and before.motor_torque_nm == 2.0
+    config = bike.sim_config
+    bike.rest()
+    truth = bike.truth
+    assert (truth.theta_h_rad, truth.omega_h_rad_s, truth.theta_m_rad, truth.omega_m_rad_s) == (0.0, 0.0, 0.0, 0.0)
+    assert (truth.tyre_twist_rad, truth.motor_torque_nm) == (0.0, 0.0)
+    assert (truth.roll_rad, truth.roll_rate_rad_s) == (0.1, 0.0)
+    assert truth.t_s == before.t_s and bike.sim_config is config
+    assert truth.theta_ref_rad == before.theta_ref_rad  # the profile runs on in time
+    sample = bike.read()  # the next period starts from rest: not the measurement the delay held back
+    assert sample.age_s == 0.0 and abs(sample.theta_h_rad) < 1e-3 and sample.t_s == pytest.approx(before.t_s + 1e-3)
+
+
+def test_at_rest_a_rider_holding_0_keeps_the_bar_there() -> None:
+    bike = SimBike(mass_kg=10.0, rider_profile="sine")
+    for _ in range(500):
+        bike.read()
+    bike.configure(rider_profile="hold", rider_params={"angle_deg": 0.0})
+    bike.rest()
+    assert {bike.read().theta_h_rad for _ in range(500)} == {0.0}
+    assert bike.truth.omega_h_rad_s == 0.0

@@ -108,3 +108,44 @@ def test_the_wheel_speed_in_the_sample_is_the_rolling_bikes_and_zero_at_standsti
     assert bike.last_sample().speed_m_s == speeds[-1] and bike.last_sample().health == Health.OK
     bike.configure(speed_m_s=0.0)
     assert bike.read().speed_m_s == 0.0
+
+
+def test_after_a_rest_the_slalom_ride_is_a_fresh_ride_from_where_the_bike_stands() -> None:
+    """SimBike.rest on the rolling bike: upright, still, heading 0, at its set speed, where it is; the
+    slalom rider's own state afresh and its course from there: the ride that follows is a fresh
+    bike's (to the rounding of the course's origin: one encoder count at most)."""
+    def ride(bike: SimBike) -> list[tuple[float, float]]:
+        out = []
+        for _ in range(4000):
+            bike.write(0.0)
+            sample = bike.read()
+            out.append((sample.theta_h_rad, sample.roll_rad))
+        return out
+
+    fresh = SimBike(mass_kg=10.0, speed_m_s=4.0, rider_profile="slalom")
+    fresh.read()
+    moved = SimBike(mass_kg=10.0, speed_m_s=4.0, rider_profile="slalom")
+    for _ in range(2345):
+        moved.read()
+        moved.write(0.3)  # pushed off its line
+    x, y, heading = moved.position
+    assert heading != 0.0 and x > 5.0
+    moved.rest()
+    truth = moved.truth
+    assert (truth.theta_h_rad, truth.omega_h_rad_s, truth.roll_rad, truth.roll_rate_rad_s) == (0.0, 0.0, 0.0, 0.0)
+    assert moved.position == (x, y, 0.0)
+    assert moved.arrays[0][kn.S_ROLLING + rolling.SPEED] == 4.0
+    a, b = ride(fresh), ride(moved)
+    assert max(abs(p[0] - q[0]) for p, q in zip(a, b)) <= 2 * math.pi / 10_000 + 1e-12
+    assert max(abs(p[1] - q[1]) for p, q in zip(a, b)) < 1e-4
+    assert max(abs(p[1]) for p in b) > 0.05  # it did ride the slalom
+
+
+def test_a_fallen_bike_at_rest_stands_up_again() -> None:
+    bike = SimBike(mass_kg=10.0, speed_m_s=2.0, rider_profile="hold", static_roll_rad=0.02)
+    for _ in range(4000):
+        bike.read()
+    assert bike.read().health == Health.IMPLAUSIBLE  # an aim rider does not balance: it fell
+    bike.rest()
+    sample = bike.read()
+    assert sample.health == Health.OK and sample.roll_rad == 0.0 and sample.speed_m_s == 2.0  # upright, rolling

@@ -2,7 +2,8 @@
 
 They run inside the loop process (backend "tests.server.fake_backends:FakeBike"), so a test steers
 them with the same sim knobs as a real simulated bike (PATCH /api/sim, `request_sim_change`), and
-reads what they were told through the report file they write when closed.
+reads what they were told through the report file they write when closed. `HardwareBike` is a
+plug-in that declares no capabilities: real hardware by default (hwio.base.BackendCapabilities).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from controller.sample import Health, SensorSample
-from hwio.base import BackendCounters, BikeIO
+from hwio.base import BackendCapabilities, BackendCounters, BikeIO
 from hwio.sim import SimBike
 
 
@@ -36,15 +37,14 @@ class FakeBike(BikeIO):
 
     Args:
         dt_s: step per read, s.
-        hardware: behave like real hardware (`paced_by_simulation` False: the tick-gap watchdog applies).
         report_path: where close() writes {"writes": the last commands, "closed": true} as JSON.
     """
 
     name = "fake"
+    capabilities = BackendCapabilities(real_hardware=False, sim_knobs=True)
 
-    def __init__(self, dt_s: float = 1e-3, hardware: bool = False, report_path: str | None = None) -> None:
+    def __init__(self, dt_s: float = 1e-3, report_path: str | None = None) -> None:
         self.dt_s = dt_s
-        self.hardware = hardware
         self.report_path = report_path
         self.t_s = 0.0
         self.theta = 0.0
@@ -54,10 +54,6 @@ class FakeBike(BikeIO):
         self._cfg = FakeSimConfig()
         self._counters = BackendCounters()
         self.closed = False
-
-    @property
-    def paced_by_simulation(self) -> bool:
-        return not self.hardware
 
     @property
     def counters(self) -> BackendCounters:
@@ -125,21 +121,56 @@ FAKE = "tests.server.fake_backends:FakeBike"
 
 
 class NoKnobsBike(FakeBike):
-    """Like a real bike (CanBike): hardware timing, no roll, and no sim knobs (no configure/sim_config),
-    so the mass of an experiment is only a label."""
+    """Like a real bike (CanBike): real hardware, no roll, and no sim knobs (FakeBike's configure is
+    never called: not declared), so the mass of an experiment is only a label."""
 
     name = "can"
-
-    def __init__(self, dt_s: float = 1e-3, report_path: str | None = None) -> None:
-        super().__init__(dt_s, hardware=True, report_path=report_path)
-
-    def __getattribute__(self, item: str) -> object:
-        if item in ("configure", "sim_config"):
-            raise AttributeError(item)
-        return super().__getattribute__(item)
+    capabilities = BackendCapabilities(real_hardware=True)
 
 
 NO_KNOBS = "tests.server.fake_backends:NoKnobsBike"
+
+
+class HardwareBike(BikeIO):
+    """A hardware backend as a plug-in would be written: FakeBike's physics behind the seam, and no
+    `capabilities` declared, so it is real hardware with nothing optional (BikeIO's default): the
+    server starts it latched, demands a token, runs every experiment on the live loop; the loop
+    applies the tick-gap watchdog.
+
+    Args:
+        dt_s: step per read, s.
+        report_path: as FakeBike's.
+        stall_path: how a test stalls it (it has no sim knobs): when this file exists, the next
+            read() removes it and hangs `stall_s` (a stuck adapter that recovers).
+        stall_s: how long, s.
+    """
+
+    name = "fake-hardware"
+
+    def __init__(self, dt_s: float = 1e-3, report_path: str | None = None, stall_path: str | None = None,
+                 stall_s: float = 0.3) -> None:
+        self._bike = FakeBike(dt_s, report_path=report_path)
+        self.stall_path, self.stall_s = stall_path, stall_s
+
+    @property
+    def counters(self) -> BackendCounters:
+        return self._bike.counters
+
+    def read(self) -> SensorSample:
+        if self.stall_path and os.path.exists(self.stall_path):
+            os.remove(self.stall_path)
+            time.sleep(self.stall_s)
+        return self._bike.read()
+
+    def write(self, motor_torque_nm: float) -> None:
+        self._bike.write(motor_torque_nm)
+
+    def close(self) -> None:
+        self._bike.close()
+
+
+HARDWARE = "tests.server.fake_backends:HardwareBike"
+"""The backend name of HardwareBike, loaded by "module:Class"."""
 
 
 class SlowSimBike(SimBike):

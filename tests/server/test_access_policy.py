@@ -40,6 +40,9 @@ def test_anything_else_is_not_loopback(host: str) -> None:
         ({"host": "localhost"}, False),
         ({"backend": "can"}, True),
         ({"backend": "can", "host": "127.0.0.1", "token": None}, True),
+        ({"backend": "tests.server.fake_backends:HardwareBike"}, True),  # declares nothing: real hardware
+        ({"backend": "tests.server.fake_backends:FakeBike"}, False),  # declares itself simulated
+        ({"backend": "no_such_module:Bike"}, True),  # cannot be read here: the safe assumption
     ],
 )
 def test_who_must_send_the_token(settings: dict, required: bool) -> None:

@@ -44,8 +44,10 @@ PAPER_DOB = {**ASSISTING, "target_inertia_kgm2": TABLE_I_IDEAL.inertia_kgm2, "ta
 
 @pytest.fixture(autouse=True)
 def _restore(sim_server: LiveServer) -> Any:
-    """Each test starts from the assisting configuration, out of the safe state."""
+    """Each test starts from the assisting configuration, out of the safe state, the bike at rest
+    (no test inherits another's motion)."""
     c = sim_server.client
+    assert c.post("/api/sim/rest").status_code == 200
     assert c.patch("/api/config", json={**ASSISTING, "force": True}).status_code == 200
     r = c.post("/api/reset")
     assert r.status_code == 200 and r.json()["safe_state"] is False, r.text

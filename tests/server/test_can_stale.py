@@ -96,3 +96,7 @@ def test_sim_endpoints_404_with_can_backend(can_rig: tuple[LiveServer, EmulatorP
     assert live.client.get("/api/sim").status_code == 404
     assert live.client.patch("/api/sim", json={"mass_kg": 3.0}, headers=live.auth()).status_code == 404
     assert live.client.patch("/api/sim", json={"mass_kg": 3.0}).status_code == 401  # no token: refused first
+    r = live.client.post("/api/sim/rest", headers=live.auth())  # no simulated bike to put at rest
+    assert r.status_code == 404 and "no simulated bike" in r.json()["detail"], r.text
+    assert live.client.post("/api/sim/rest").status_code == 401
+    assert not any(e["kind"] == "sim_rest" for e in live.client.get("/api/status").json()["events"])

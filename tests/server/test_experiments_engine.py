@@ -128,6 +128,7 @@ def test_row_buffer_counts_drops_and_losses() -> None:
     buf.lost(7, 9)
     buf.offer_rows(rows[2:], 9)
     assert buf.count == 3 and buf.dropped == 2 and buf.lost_rows == 7 and buf.latest_t_s() == 2.0
+    assert buf.losses == [(2, 7)]  # the hole sits before the third stored row
     assert math.isnan(buf.rows[0, COLUMN["theta_h_rad"]])
 
 

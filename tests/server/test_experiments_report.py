@@ -151,3 +151,14 @@ def test_can_frame_log_writes_both_directions_and_counts_what_it_lost(tmp_path: 
     assert [f.is_rx for f in frames[:5]] == [True, False, True, False, True]
     assert frames[5].is_extended_id and bytes(frames[5].data) == b"\x01\x02\x03"
     assert bytes(frames[2].data) == bytes([2] * 8)
+
+
+def test_the_report_adds_the_slalom_table() -> None:
+    from server.experiments.report import SLALOM_LOAD_KG, _slalom_row, format_slalom
+
+    row = _slalom_row(3.0)
+    assert row["mass_kg"] == SLALOM_LOAD_KG and row["bicycle"]["rider_torque_source"] != "torque sensor"
+    extra = row["loaded"]["rider_torque_rms_nm"] - row["unloaded"]["rider_torque_rms_nm"]
+    assert row["bicycle_removed"] == pytest.approx((row["loaded"]["rider_torque_rms_nm"] - row["bicycle"]["rider_torque_rms_nm"]) / extra)
+    lines = format_slalom([row])
+    assert any("3 m/s" in line and "% removed" in line for line in lines)

@@ -26,7 +26,7 @@ from server.errors import Invalid, LoopUnavailable, Unstable
 from server.loop.changes import build_config
 from server.loop.client import LoopClient, LoopOptions
 from tests.server.conftest import start_server, test_settings
-from tests.server.fake_backends import FAKE, SLOW_SIM
+from tests.server.fake_backends import FAKE, HARDWARE, SLOW_SIM
 from tests.server.processes import ServerProcess, alive, wait_for
 
 PERIOD_S = 1e-3
@@ -234,7 +234,7 @@ def test_an_unstable_initial_config_starts_latched() -> None:
 
 
 def test_a_stalled_loop_is_unhealthy_and_latches_when_it_resumes() -> None:
-    client = _client(FAKE, {"hardware": True}, watchdog_s=0.1)
+    client = _client(HARDWARE, watchdog_s=0.1)
     try:
         _ticks(client, 50)
         assert client.healthy()
@@ -293,13 +293,14 @@ def test_an_estop_to_a_loop_stalled_until_its_channel_is_full_blocks_nothing() -
         stop()
 
 
-def test_watchdog_on_a_hardware_backend_stall() -> None:
-    client = _client(FAKE, {"hardware": True}, watchdog_s=0.1)
+def test_watchdog_on_a_hardware_backend_stall(tmp_path: Path) -> None:
+    stall = tmp_path / "stall"
+    client = _client(HARDWARE, {"stall_path": str(stall)}, watchdog_s=0.1)
     try:
         _ticks(client, 50)
         assert client.safety_snapshot()["safe_state"] is False
         t0 = time.time()
-        client.request_sim_change({"stall_read_s": 0.3})
+        stall.touch()  # the next read() hangs 0.3 s
         wait_for(lambda: client.safety_snapshot()["cause"] == "watchdog", 5.0, "watchdog")
         events = client.status_snapshot()["events"]
         assert any(e["kind"] == "safe_state_entered" and e["cause"] == "watchdog" and e["t"] >= t0 for e in events)

@@ -181,7 +181,26 @@ def test_overflow_before_start_is_counted_and_recorded(tmp_path: Path) -> None:
     np.testing.assert_array_equal(got.rows, _expected(10))  # the first 10 kept, the rest dropped
     assert sum(e["dropped"] for e in _overflow_events(stats.mcap_path)) == 90
     closed = [json.loads(e["detail"]) for e in got.events if e["kind"] == "recorder_closed"]
-    assert closed == [{"bad_rows": 0, "events_dropped": 0, "overflow_count": 90, "rows_offered": 100, "rows_written": 10}]
+    assert closed == [{"bad_rows": 0, "events_dropped": 0, "overflow_count": 90, "rows_lost": 0, "rows_offered": 100, "rows_written": 10}]
+
+
+def test_rows_lost_from_the_ring_are_counted_and_marked(tmp_path: Path) -> None:
+    """The pump reports ticks the loop's ring overwrote (Sink.lost): counted, an event where the hole
+    is, and in the closing totals — a live run fails on them (server.experiments.live.close_recorder)."""
+    rec = Recorder(tmp_path, {})
+    rec.start()
+    for i in range(5):
+        rec.offer(make_row(i))
+    rec.lost(7, 12)
+    for i in range(12, 15):
+        rec.offer(make_row(i))
+    stats = rec.close()
+    assert stats.rows_lost == 7 and stats.rows_written == 8 and stats.overflow_count == 0
+    got = read_mcap(stats.mcap_path)
+    lost = [e for e in got.events if e["kind"] == "telemetry_lost"]
+    assert len(lost) == 1 and lost[0]["detail"].startswith("7 ticks (from tick 5)")
+    closed = [json.loads(e["detail"]) for e in got.events if e["kind"] == "recorder_closed"]
+    assert closed[0]["rows_lost"] == 7 and got.metadata["powersteer.summary"]["rows_lost"] == 7
 
 
 def test_overflow_with_a_stalled_writer(tmp_path: Path) -> None:

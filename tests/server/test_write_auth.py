@@ -75,6 +75,7 @@ TOKEN_REQUIRED = {
     "a configured token on loopback": {"token": "tok-123"},
     "bound off loopback (token generated)": {"host": "0.0.0.0"},
     "the real bike on loopback (token generated)": {"backend": "can"},
+    "a hardware plug-in on loopback (token generated)": {"backend": "tests.server.fake_backends:HardwareBike"},
 }
 
 

@@ -36,6 +36,8 @@ def open_dashboard(page: Any, server: LiveServer, with_token: bool = True) -> No
 
 
 def reset_config(server: LiveServer) -> None:
+    # the bike at rest first, so no test inherits another's motion (POST /api/sim/rest latches; the reset leaves it)
+    assert server.http.post("/api/sim/rest", headers=server.auth).status_code == 200
     server.http.post("/api/reset", headers=server.auth)
     r = server.http.patch(
         "/api/config",
@@ -76,6 +78,27 @@ def test_omega_change_in_page_reaches_api(page: Any, live_server: LiveServer) ->
     page.click("#apply")
     page.wait_for_function("document.getElementById('apply-result').textContent.startsWith('applied')", timeout=10_000)
     assert live_server.http.get("/api/config").json()["omega_c_hz"] == pytest.approx(4.0)
+    assert unexpected_errors(page) == []
+
+
+def test_the_bicycle_law_is_set_up_and_followed_in_page(page: Any, live_server: LiveServer) -> None:
+    """Its schedule and load are configuration like any field, and the page shows which law is in force."""
+    reset_config(live_server)
+    open_dashboard(page, live_server)
+    page.wait_for_function("document.getElementById('f-omega_c_hz').value === '3'")
+    page.wait_for_function("document.getElementById('bicycle-state').textContent.startsWith('not running')", timeout=5_000)
+    page.select_option("#f-assist_mode", "bicycle")
+    page.fill("#f-handover_speed_m_s", "2")
+    page.select_option("#f-estimate_load", "false")
+    page.fill("#f-seat_load_kg", "8")
+    page.click("#apply")
+    page.wait_for_function("document.getElementById('apply-result').textContent.startsWith('applied')", timeout=60_000)
+    body = live_server.http.get("/api/config").json()
+    assert (body["assist_mode"], body["handover_speed_m_s"], body["estimate_load"], body["seat_load_kg"]) == ("bicycle", 2.0, False, 8.0)
+    # the standstill rig does not roll: the standstill law is in force, with the configured load
+    page.wait_for_function("document.getElementById('bicycle-state').textContent.includes('standstill law')", timeout=10_000)
+    assert "load 8.0 kg" in page.text_content("#bicycle-state")
+    reset_config(live_server)
     assert unexpected_errors(page) == []
 
 

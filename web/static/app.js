@@ -9,9 +9,12 @@ const STATUS_PERIOD_MS = 1000; // /api/status at 1 Hz
 const PREVIEW_DEBOUNCE_MS = 250;
 
 const $ = (id) => document.getElementById(id);
-const CONFIG_FIELDS = ["omega_c_hz", "spring", "assist_mode", "proportional_gain"];
+const CONFIG_FIELDS = ["omega_c_hz", "spring", "assist_mode", "proportional_gain", "standstill_mode", "handover_speed_m_s",
+  "handover_hysteresis_m_s", "bicycle_low_gain", "estimate_load", "seat_load_kg"];
 const SIM_FIELDS = ["mass_kg", "rider_profile"];
-const NUMERIC = new Set(["omega_c_hz", "proportional_gain", "mass_kg"]);
+const NUMERIC = new Set(["omega_c_hz", "proportional_gain", "mass_kg", "handover_speed_m_s", "handover_hysteresis_m_s",
+  "bicycle_low_gain", "seat_load_kg"]);
+const BOOLEAN = new Set(["estimate_load"]);
 
 const ui = {
   running: null,       // last GET /api/config body
@@ -96,6 +99,11 @@ async function pollStatus() {
     (safety.safe_state ? " · safe state: " + (safety.cause || "") + (safety.detail ? " (" + safety.detail + ")" : "") : "");
   takeEstopPort(st);
   keepHeartbeat(st.heartbeat);
+  const bike = st.bicycle_law;
+  $("bicycle-state").textContent = bike
+    ? "now: " + (bike.blend >= 1 ? "bicycle law" : bike.blend <= 0 ? "standstill law" : "handing over (" + bike.blend.toFixed(2) + ")") +
+      " · " + bike.speed_m_s.toFixed(1) + " m/s · load " + (bike.load_known ? bike.load_kg.toFixed(1) + " kg" : "not known yet")
+    : "not running (another assist mode)";
   const events = st.events || [];
   if (events.length !== ui.lastEventCount || (events.length && events[events.length - 1].t !== ui.lastEventT)) {
     ui.lastEventCount = events.length;
@@ -125,6 +133,7 @@ function keepHeartbeat(hb) {
 function fieldValue(name) {
   const el = $("f-" + name);
   if (NUMERIC.has(name)) { const v = parseFloat(el.value); return isFinite(v) ? v : null; }
+  if (BOOLEAN.has(name)) return el.value === "true";
   return el.value;
 }
 

@@ -1,5 +1,6 @@
 """GET/PATCH /api/sim: knobs of the simulated bike (404 with any other backend), and its true
-parameters (`truth`: what an identification on it should find)."""
+parameters (`truth`: what an identification on it should find); POST /api/sim/rest: the bike at rest,
+latched in the safe state."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from fastapi import APIRouter, HTTPException
 from controller.params import TABLE_I_MOTOR
 from hwio.sim import SimConfig
 from server.api.deps import LoopDep, WriteAuth
-from server.api.schemas import RefusedOut, SimOut, SimPatch
+from server.api.schemas import RefusedOut, SimOut, SimPatch, SimRestOut
 
 router = APIRouter(prefix="/api/sim", tags=["sim"])
 
@@ -53,3 +54,21 @@ def get_sim(loop: LoopDep) -> dict[str, Any]:
 def patch_sim(body: SimPatch, loop: LoopDep) -> dict[str, Any]:
     snap = loop.request_sim_change(body.changes())
     return {**snap, "truth": simulated_truth(loop.sim_config)}
+
+
+@router.post(
+    "/rest",
+    response_model=SimRestOut,
+    dependencies=[WriteAuth],
+    summary="Put the simulated bike at rest, latched in the safe state",
+    description="At a tick boundary, in this order: the safe state latched with the assist torque cut to 0 N·m at once "
+    "(cause sim_rest — triggers no capture —, detail \"the simulated bike put at rest by POST /api/sim/rest\"); the bike at rest — handlebar and "
+    "motor at 0 rad and still, tyre untwisted, the rolling bike upright and heading 0 at its configured speed, the slalom "
+    "rider's own state afresh; the controller's filters settled there and the oscillation monitor reset. Time, the sim "
+    "knobs and the rider's profile are kept: a rider who does not hold 0 rad (every profile but `hold` at 0°) steers "
+    "the bar again at once, in the safe state too (the rider is not the assist). Leave it with POST /api/reset. "
+    "503: not taken before its deadline (or other changes ahead of it), nothing changed.",
+    responses={401: {"model": RefusedOut}, 404: {"model": RefusedOut}, 503: {"model": RefusedOut}},
+)
+def rest_sim(loop: LoopDep) -> dict[str, Any]:
+    return loop.rest_sim("POST /api/sim/rest")
