@@ -16,8 +16,10 @@ setup-browser:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	fi
 
+# The demo starts in the bicycle law (the rolling bike without a torque sensor); at standstill it runs
+# its standstill law, the robust DOB (PATCH /api/sim {"speed_m_s": 3, "rider_profile": "slalom"} to ride).
 demo: setup-python
-	powersteer serve
+	POWERSTEER_ASSIST_MODE=bicycle powersteer serve
 
 test: setup
 	$(PYTHON) -c "import hwio.batch"  # compile the tick kernels once (13–26 s), before anything is timed
