@@ -7,6 +7,7 @@ import sys
 from fastapi import FastAPI
 
 from server.api import errors
+from server.api.responses import document_refusals
 from server.api.auth import MIN_TOKEN_CHARS, AccessPolicy, FailedAttempts, resolve_token, weak_token, writes_require_token
 from server.api.guard import AccessGuard, WriteAudit
 from server.api.lifespan import make_lifespan
@@ -53,4 +54,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (config, sim, state, status, analysis, safety, experiments, sweeps, identification, captures, parameter_sets):
         app.include_router(module.router)
     app.include_router(dashboard_router)  # the page at / and its static files
+    document_refusals(app)  # every refusal a route can give, in its OpenAPI responses
     return app

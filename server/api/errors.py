@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from typing import Any
 
+from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
+
+from server.api.responses import api_routes
 from server.errors import Busy, Conflict, Invalid, LoopUnavailable, NotAvailable, Refused, Unstable
 from server.plain import plain
 
@@ -39,7 +45,31 @@ async def _invalid(_: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=422, content={"detail": plain(list(exc.errors()))})
 
 
+def allow_header(app: Any, scope: dict[str, Any]) -> str | None:
+    """The methods of every route whose path matches `scope`'s, for a 405's `Allow`: Starlette
+    lists only those of the first route that matched the path, and FastAPI has a route per method."""
+    methods: set[str] = set()
+    for route in api_routes(app.router.routes):
+        route_methods = getattr(route, "methods", None)
+        if not route_methods:
+            continue
+        match, _ = route.matches({**scope, "method": next(iter(route_methods))})
+        if match is Match.FULL:
+            methods |= set(route_methods)
+    return ", ".join(sorted(methods)) if methods else None
+
+
+async def _http(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 405:
+        allow = allow_header(request.app, request.scope)
+        if allow is not None:
+            exc.headers = {**(exc.headers or {}), "Allow": allow}
+    return await http_exception_handler(request, exc)
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers on `app`."""
     app.add_exception_handler(Refused, _refused)
     app.add_exception_handler(RequestValidationError, _invalid)
+    app.add_exception_handler(StarletteHTTPException, _http)

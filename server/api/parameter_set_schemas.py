@@ -19,9 +19,27 @@ from controller.parameter_sets import NAME_PATTERN, VALUE_RANGES
 NAME_FIELD = Field(pattern=NAME_PATTERN.pattern, description="1–64 characters: letters, digits, '_', '.', '-' (it is the file name).")
 
 
+POSITIVE = frozenset({"C_M_nms_per_rad"})
+"""Values the controller's model needs above their range's low end: its motor section must be
+damped (controller.models.motor_section), so C_M = 0 is refused here, not at the first analysis."""
+
+
 def _value(name: str, unit: str, what: str) -> Any:
     low, high = VALUE_RANGES[name]
+    if name in POSITIVE:
+        return Field(None, gt=low, le=high, allow_inf_nan=False, description=f"{what}, {unit} (above {low}, at most {high}).")
     return Field(None, ge=low, le=high, allow_inf_nan=False, description=f"{what}, {unit} ({low}…{high}).")
+
+
+def _one_source_schema(schema: dict[str, Any]) -> None:
+    """The rule of `ParameterSetIn._one_source` in the schema: the seven values, or
+    `from_identification` without any of them (nor mass_kg, ci95)."""
+    schema["anyOf"] = [
+        {"required": list(PARAMETER_NAMES), "properties": {"from_identification": {"type": "null"}}},
+        {"required": ["from_identification"],
+         "properties": {"from_identification": {"type": "string"},
+                        **{name: False for name in (*PARAMETER_NAMES, "mass_kg", "ci95")}}},
+    ]
 
 
 class ParameterSetValues(BaseModel):
@@ -42,6 +60,8 @@ class ParameterSetIn(ParameterSetValues):
     """POST /api/parameter-sets: a set given by its values, or `from_identification` (a run's id:
     what it identified, the rest from the running model). An existing saved name is a 409 unless
     `overwrite`; a built-in name is always a 409."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=_one_source_schema)
 
     name: str = NAME_FIELD
     from_identification: str | None = Field(None, min_length=1, max_length=100,

@@ -28,10 +28,15 @@ from controller.assist import (
     VELOCITY_FILTER_RANGE_HZ,
 )
 from controller.conditions import TUNING_FIELDS
+from hwio.rider import BALANCE_PROFILES, PROFILES, TORQUE_PROFILES
 from controller.parameter_sets import NAME_PATTERN
 from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN, Q_DAMPING
 from server.api.names import ModeName, QVariantName, SpringName, SpringOrCustom, StandstillModeName
 
+
+
+RiderProfileName = Literal[tuple(sorted({*PROFILES, *TORQUE_PROFILES, *BALANCE_PROFILES}))]  # type: ignore[valid-type]
+"""A simulated rider profile (hwio.rider)."""
 
 
 class _Strict(BaseModel):
@@ -156,7 +161,9 @@ class SimPatch(BaseModel):
     spring: SpringName = Field(None, description="Spring set fitted to the simulated bike.")
     spring_stiffness_nm_per_rad: float | None = Field(None, ge=1.0, le=1000.0, allow_inf_nan=False,
                                                       description="A custom spring's k, N·m/rad (null: the `spring` set's).")
-    rider_profile: str = Field(None, min_length=1, max_length=64, description="Simulated rider profile (hold, alternating_30deg, sine, chirp, step, recorded).")
+    rider_profile: RiderProfileName = Field(None, description="Simulated rider profile: an aim (hold, alternating_30deg, sine, "
+                                            "chirp, step, recorded), an open-loop torque (torque_sine, torque_chirp), or slalom "
+                                            "(the rider of the rolling bike: needs speed_m_s > 0).")
     rider_params: dict[str, Any] = Field(None, description="Keyword parameters of the rider profile.")
     torque_sensor: bool = Field(None, description="The simulated bike has a rider-torque sensor (default true); false: "
                                 "rider_torque_nm is null in the state and NaN in the telemetry, the samples carry "

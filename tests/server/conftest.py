@@ -40,10 +40,17 @@ class LiveServer:
         return {"Authorization": f"Bearer {self.settings.token}"} if self.settings.token else {}
 
 
-def start_server(settings: Settings) -> tuple[LiveServer, Callable[[], None]]:
-    """Serve create_app(settings) on 127.0.0.1:<ephemeral> (whatever settings.host says — never off loopback)."""
+def start_server(settings: Settings, tcp_nodelay: bool = False) -> tuple[LiveServer, Callable[[], None]]:
+    """Serve create_app(settings) on 127.0.0.1:<ephemeral> (whatever settings.host says — never off loopback).
+
+    `tcp_nodelay`: the accepted connections send without Nagle's delay (they inherit it from this
+    socket; uvicorn does not set it on sockets it is given): without it each request on a kept-alive
+    connection waits ≈ 40 ms for the client's delayed ACK — what a client making many requests
+    (the schemathesis fuzz) notices."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if tcp_nodelay:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     app = create_app(settings.model_copy(update={"port": port}))  # the app knows the port it is served on

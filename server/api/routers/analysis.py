@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -37,7 +39,8 @@ from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN, Q_DAMPING
 from server.api.bicycle_schemas import BicycleAnalysisOut, CustomBicycleSetIn
 from server.api.deps import LoopDep
 from server.api.names import SPRINGS, ModeName, SpringName
-from server.api.schemas import FrequencyResponseOut, RefusedOut, RobustnessOut, StabilityOut
+from server.api.responses import CROSS_FIELD_422, refusals
+from server.api.schemas import FrequencyResponseOut, RobustnessOut, StabilityOut
 from server.errors import Invalid
 from server.api.routers.parameter_sets import OptionalStoreDep
 from server.loop.changes import PARAMETER_SET, build_config, pole_report_dict
@@ -45,6 +48,23 @@ from server.loop.changes import PARAMETER_SET, build_config, pole_report_dict
 router = APIRouter(prefix="/api/analysis", tags=["analysis"])
 
 Q_LEAD_MAX = max(a1 + a2 for a1, a2 in Q_DAMPING.values())
+
+F_LOWEST_HZ = 1e-4
+"""Lowest frequency of a Bode request, Hz (a subnormal one divides by zero in the response)."""
+
+
+@contextmanager
+def _analysable() -> Iterator[None]:
+    """An analysis the model cannot be put through (a saved parameter set without damping, …) is
+    the request's fault, not the server's: Invalid (422)."""
+    try:
+        yield
+    except (ValueError, ArithmeticError) as exc:
+        raise Invalid(f"the model cannot be analysed: {exc}") from None
+
+
+_ANALYSIS_REFUSALS = refusals(422, c422=CROSS_FIELD_422 + " Also: f_min_hz below f_max_hz; a bicycle set, speeds "
+                              "and front load the model takes.")
 
 
 def _bounded(lo: float, hi: float, unit: str) -> Any:
@@ -110,23 +130,26 @@ def _identity(cfg: AssistConfig) -> dict[str, Any]:
     "/frequency-response",
     response_model=FrequencyResponseOut,
     summary="Bode data θ_H/T_H: the paper's G_R, the felt target G_T, with mass, the closed loop and the discrete loop as run",
+    responses=_ANALYSIS_REFUSALS,
 )
 def get_frequency_response(
     cfg: ModelConfigQ,
-    f_min_hz: Annotated[float, Query(gt=0.0, le=1e4, allow_inf_nan=False, description="Hz.")] = 0.01,
-    f_max_hz: Annotated[float, Query(gt=0.0, le=1e4, allow_inf_nan=False, description="Hz.")] = 100.0,
+    f_min_hz: Annotated[float, Query(ge=F_LOWEST_HZ, le=1e4, allow_inf_nan=False, description="Hz.")] = 0.01,
+    f_max_hz: Annotated[float, Query(ge=F_LOWEST_HZ, le=1e4, allow_inf_nan=False, description="Hz.")] = 100.0,
     n: Annotated[int, Query(ge=2, le=2000, description="Log-spaced points.")] = 200,
 ) -> dict[str, Any]:
     if not f_min_hz < f_max_hz:
         raise HTTPException(422, f"f_min_hz ({f_min_hz}) must be below f_max_hz ({f_max_hz})")
     f = np.logspace(math.log10(f_min_hz), math.log10(f_max_hz), n)
-    fr = frequency_response(cfg, f)
+    with _analysable():
+        fr = frequency_response(cfg, f)
+        match = target_match(cfg)
     body: dict[str, Any] = {"f_hz": fr["f_hz"]}
     for key in ("ideal", "target", "with_mass", "closed_loop", "closed_loop_discrete"):
         bode = fr[key]
         assert isinstance(bode, dict)
         body[key] = {"mag_db": _finite(bode["mag_db"]), "phase_deg": _finite(bode["phase_deg"])}
-    body["target_match"] = dataclasses.asdict(target_match(cfg))
+    body["target_match"] = dataclasses.asdict(match)
     body.update(_identity(cfg))
     return body
 
@@ -135,6 +158,7 @@ def get_frequency_response(
     "/stability",
     response_model=StabilityOut,
     summary="Closed-loop poles: continuous design (s-plane, rad/s) and discrete loop as run (z-plane)",
+    responses=_ANALYSIS_REFUSALS,
 )
 def get_stability(
     cfg: ModelConfigQ,
@@ -146,10 +170,11 @@ def get_stability(
         float, Query(ge=0.0, le=1e3, allow_inf_nan=False, description="Environment damping, N·m·s/rad (the rider's arms).")
     ] = 6.0,
 ) -> dict[str, Any]:
-    reports = stability(cfg)
-    contact = pole_report(
-        closed_loop(cfg, discrete=True, environment=(contact_stiffness_nm_per_rad, contact_damping_nms_per_rad))
-    )
+    with _analysable():
+        reports = stability(cfg)
+        contact = pole_report(
+            closed_loop(cfg, discrete=True, environment=(contact_stiffness_nm_per_rad, contact_damping_nms_per_rad))
+        )
     return {
         "continuous": pole_report_dict(reports["continuous"]),
         "discrete": pole_report_dict(reports["discrete"], cfg.sample_hz),
@@ -167,6 +192,7 @@ def get_stability(
     description="What the stability guard checks (with a coarser search, `search=guard`): stable everywhere, "
     "the worst point, its margin ρ (decay rate against the unassisted loop's; ≤ 0 is unstable), every grid point, "
     "and the free-handlebar loop. The full search takes a fraction of a second.",
+    responses=_ANALYSIS_REFUSALS,
 )
 def get_robustness(
     cfg: ModelConfigQ,
@@ -174,9 +200,10 @@ def get_robustness(
     search: Annotated[str, Query(pattern="^(full|guard)$", description="full (default) or guard (the guard's coarser search).")] = "full",
     grid: Annotated[bool, Query(description="Include every grid point.")] = True,
 ) -> dict[str, Any]:
-    report = loop.stability.robust(cfg, full=search == "full")
-    # for the bicycle law part of the guard's verdict; for the standstill laws only reported
-    rolling = loop.stability.cached_call(rolling_report_dict, cfg, grid)
+    with _analysable():
+        report = loop.stability.robust(cfg, full=search == "full")
+        # for the bicycle law part of the guard's verdict; for the standstill laws only reported
+        rolling = loop.stability.cached_call(rolling_report_dict, cfg, grid)
     return {**report.as_dict(with_grid=grid), **_identity(cfg), "search": search, "rolling": rolling}
 
 
@@ -255,7 +282,7 @@ def _law(cfg: AssistConfig) -> dict[str, Any]:
     "spring is the configuration's in both cases.\n\n"
     "Speeds: at most 401, each within 0…15 m/s (also the search range of the characteristic speeds). "
     "The computation (≈ 0.03–0.3 s) runs in the stability guard's worker process and is cached.",
-    responses={422: {"model": RefusedOut}, 503: {"model": RefusedOut}},
+    responses=_ANALYSIS_REFUSALS,
 )
 def get_bicycle(
     cfg: ConfigQ,

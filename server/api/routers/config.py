@@ -8,7 +8,8 @@ from fastapi import APIRouter
 
 from server.api.deps import LoopDep, WriteAuth
 from server.api.routers.parameter_sets import OptionalStoreDep
-from server.api.schemas import ConfigOut, ConfigPatch, RefusedOut
+from server.api.responses import CROSS_FIELD_422, refusals
+from server.api.schemas import ConfigOut, ConfigPatch
 from server.loop.changes import resolved_changes
 
 router = APIRouter(prefix="/api/config", tags=["config"])
@@ -29,7 +30,7 @@ async def get_config(loop: LoopDep) -> dict[str, Any]:
     '`"force": true` (then applied and recorded as an event). Invalid values: 422, nothing changed. '
     '`"parameter_set": name` switches the controller\'s model to that set (GET /api/parameter-sets), judged the same '
     'way; a `spring` sent with it replaces the set\'s k.',
-    responses={401: {"model": RefusedOut}, 409: {"model": RefusedOut}, 422: {"model": RefusedOut}},
+    responses=refusals(409, 422, c422=CROSS_FIELD_422),
 )
 def patch_config(body: ConfigPatch, loop: LoopDep, store: OptionalStoreDep) -> dict[str, Any]:
     # The set is looked up here: the loop client builds the change without the store.

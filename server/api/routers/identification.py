@@ -13,6 +13,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.api.deps import IdentificationDep, WriteAuth
+from server.api.responses import refusals
 from server.api.schemas import RefusedOut
 from server.experiments.identification import FILES, IdentificationManager
 from server.experiments.runs import FINAL
@@ -90,10 +91,7 @@ def cancel_identification(run_id: str, manager: IdentificationDep) -> dict[str, 
 _MEDIA = {"twist.png": "image/png", "frequency-response.png": "image/png", "data.mcap": "application/octet-stream", "data.csv": "text/csv"}
 
 
-@router.get("/{run_id}/{name}", summary="A file of the run: twist.png (Fig 7), frequency-response.png, data.mcap, data.csv",
-            response_class=FileResponse, responses={404: {"model": RefusedOut}, 409: {"model": RefusedOut}})
-def get_file(run_id: str, name: Literal["twist.png", "frequency-response.png", "data.mcap", "data.csv"],
-             manager: IdentificationDep) -> FileResponse:
+def _file(run_id: str, name: str, manager: IdentificationManager) -> FileResponse:
     body = _known(manager, run_id)
     if body["status"] not in FINAL:
         raise HTTPException(409, f"identification {run_id} is {body['status']}: its files are complete when it has ended",
@@ -103,3 +101,22 @@ def get_file(run_id: str, name: Literal["twist.png", "frequency-response.png", "
     if path is None or not path.is_file():
         raise HTTPException(404, f"{name} of {run_id} does not exist (the test that makes it was not run or was stopped)")
     return FileResponse(path, media_type=_MEDIA[name], filename=f"{run_id}-{name}")
+
+
+def _file_route(name: str, summary: str) -> None:
+    """GET /{run_id}/<name>: one route per file (a `/{run_id}/{name}` route would also answer
+    GET /{run_id}/cancel, with a 422, where the method is the mistake: 405)."""
+
+    def get_file(run_id: str, manager: IdentificationDep) -> FileResponse:
+        return _file(run_id, name, manager)
+
+    get_file.__name__ = f"get_{name.replace('.', '_').replace('-', '_')}"
+    router.add_api_route(f"/{{run_id}}/{name}", get_file, methods=["GET"], summary=summary, response_class=FileResponse,
+                         responses=refusals(404, 409, c409="The run has not ended yet (Retry-After)."))
+
+
+for _name, _summary in (("twist.png", "The spring test's twist plot (Fig 7)"),
+                        ("frequency-response.png", "The measured frequency responses and the fits"),
+                        ("data.mcap", "The MCAP recording of the run"),
+                        ("data.csv", "Every tick of the run (CSV)")):
+    _file_route(_name, _summary)

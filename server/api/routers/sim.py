@@ -11,6 +11,7 @@ from fastapi import APIRouter, HTTPException
 from controller.params import TABLE_I_MOTOR
 from hwio.sim import SimConfig
 from server.api.deps import LoopDep, WriteAuth
+from server.api.responses import refusals
 from server.api.schemas import RefusedOut, SimOut, SimPatch, SimRestOut
 
 router = APIRouter(prefix="/api/sim", tags=["sim"])
@@ -49,7 +50,8 @@ def get_sim(loop: LoopDep) -> dict[str, Any]:
     dependencies=[WriteAuth],
     summary="Change simulated-bike knobs at a tick boundary",
     description="Forwarded to SimBike.configure(); a value it rejects is a 422 and nothing changes.",
-    responses={401: {"model": RefusedOut}, 404: {"model": RefusedOut}, 422: {"model": RefusedOut}},
+    responses=refusals(404, 422, c422="A knob or value the simulated bike refuses, also between knobs (slalom needs "
+                       "speed_m_s > 0, rider_params the profile does not take, …): nothing changed."),
 )
 def patch_sim(body: SimPatch, loop: LoopDep) -> dict[str, Any]:
     snap = loop.request_sim_change(body.changes())
