@@ -488,7 +488,9 @@ class AssistController:
     (`controller_compute`) and a commit another (`controller_commit`).
     """
 
-    def __init__(self, config: AssistConfig) -> None:
+    def __init__(self, config: AssistConfig, bicycle_tables: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """`bicycle_tables`: the bicycle law's tables already built (`PreparedConfig.bicycle_tables`), so a
+        controller started in that law builds none (scipy) itself."""
         self._config = config
         specs = block_specs(config)
         names = [n for n in specs if BLOCK_INPUT[n] == _THETA] + [n for n in specs if BLOCK_INPUT[n] == _TORQUE]
@@ -514,9 +516,7 @@ class AssistController:
         self._plan_law(config)
         self._bicycle: BicycleArrays | None = None
         self._bicycle_state = new_bicycle_state()
-        self._bicycle_source: np.ndarray | None = None
-        self._bicycle_table = np.zeros(0)
-        self._plan_bicycle(config, None)
+        self._plan_bicycle(config, bicycle_tables)
         self._pending = False
 
     @property
@@ -551,11 +551,8 @@ class AssistController:
             self._bicycle = None
             self._bicycle_state[:] = new_bicycle_state()  # a later switch starts at blend 0, observer restarted
             return
-        source, coefficients = tables if tables is not None else _bicycle_tables(config)
-        if self._bicycle is None or self._bicycle_source is not source:
-            self._bicycle_table = source.copy()  # the cached table is read-only; the kernels' signature wants a writable one
-            self._bicycle_source = source
-        self._bicycle = BicycleArrays(self._bicycle_table, pack_bicycle_parameters(config.bicycle_law, config.dt_s, coefficients),
+        table, coefficients = tables if tables is not None else _bicycle_tables(config)
+        self._bicycle = BicycleArrays(table, pack_bicycle_parameters(config.bicycle_law, config.dt_s, coefficients),
                                       self._bicycle_state)
 
     def _plan_law(self, config: AssistConfig) -> None:

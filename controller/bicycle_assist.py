@@ -203,7 +203,8 @@ def bicycle_tables(spring_nm_per_rad: float, motor_inertia_kgm2: float, motor_vi
     coefficients = np.concatenate([
         [per_kg("C1")[1, 0], per_kg("C1")[1, 1], per_kg("K0")[1, 0], per_kg("K0")[1, 1],
          per_kg("K2")[1, 0], per_kg("K2")[1, 1], cs_per_kg], a0, a1])
-    table.flags.writeable = False
+    # the table stays writable only because the kernels' signature (float64[::1]) refuses a read-only
+    # array: it is shared by every controller of this drive (the cache) and nothing ever writes it
     coefficients.flags.writeable = False
     return table, coefficients
 
@@ -429,8 +430,7 @@ def observer_matrices(table: NDArray[np.float64], speed_m_s: float, load_kg: flo
     bs = new_state()
     bs[BS_LOAD] = load_kg
     _locate(np.zeros(BP_SIZE), bs, speed_m_s)
-    writable = np.array(table)  # the kernels' signature wants a writable array
-    entries = np.array([_entry(writable, bs, k) for k in range(POINT_SIZE)])
+    entries = np.array([_entry(table, bs, k) for k in range(POINT_SIZE)])
     a = entries[:N_X * N_X].reshape(N_X, N_X)
     b = entries[N_X * N_X:N_X * N_X + N_X]
     gain = entries[N_X * N_X + N_X:].reshape(N_X, N_Y)

@@ -310,9 +310,11 @@ class LoopCore:
         on_event: Callable[[Event], None] | None = None,
         oscillation: OscillationConfig | None = OscillationConfig(),
     ) -> None:
-        self.controller = AssistController(config.config if isinstance(config, PreparedConfig) else config)
-        if isinstance(config, PreparedConfig):
+        if isinstance(config, PreparedConfig):  # the loop process: every table comes built, none is built here
+            self.controller = AssistController(config.config, config.bicycle_tables)
             self.controller.reconfigure(config)
+        else:
+            self.controller = AssistController(config)
         self._needs_settle = True
         self.limiter = TorqueLimiter(limits)
         self.safety = SafetyState()

@@ -215,7 +215,6 @@ def test_bad_settings_are_refused(bad: dict[str, object]) -> None:
 
 def test_the_kernels_give_the_bits_of_their_python_form() -> None:
     table, coefficients = ba.bicycle_tables(33.6805, 0.002975, 0.00253, 1e-3)
-    table = table.copy()
     bp = ba.pack_parameters(ba.BicycleLaw(), 1e-3, coefficients)
     fast, slow = ba.new_state(), ba.new_state()
     rng = np.random.default_rng(3)
@@ -229,3 +228,14 @@ def test_the_kernels_give_the_bits_of_their_python_form() -> None:
         ba.bicycle_commit(table, bp, fast, a[0])
         ba.bicycle_commit.py_func(table, bp, slow, b[0])
         assert np.array_equal(fast, slow)
+
+
+def test_a_loop_started_from_a_prepared_configuration_builds_no_table_itself() -> None:
+    """The loop process gets its configuration prepared by the server: the bicycle law's table is that one."""
+    from controller.loop import LoopCore
+
+    prepared = AssistController(AssistConfig()).prepare(BICYCLE)
+    assert prepared.bicycle_tables is not None
+    core = LoopCore(prepared, LimiterConfig())
+    assert core.controller.bicycle_arrays is not None
+    assert core.controller.bicycle_arrays.table is prepared.bicycle_tables[0]

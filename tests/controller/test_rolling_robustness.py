@@ -29,7 +29,6 @@ def test_the_linear_loop_is_what_the_kernels_compute(delay: int) -> None:
     closed = rr._bicycle_law_loop(cfg, plant, v, cfg.seat_load_kg, delay)
     table, coefficients = ba.bicycle_tables(cfg.plant.spring_stiffness_nm_per_rad, cfg.plant.motor.inertia_kgm2,
                                             cfg.plant.motor.viscous_nms_per_rad, cfg.dt_s)
-    table = table.copy()
     bp = ba.pack_parameters(cfg.bicycle_law, cfg.dt_s, coefficients)
     bs = ba.new_state()
     x = np.array([0.02, 0.01, 0.012, 0.05, -0.1, 0.0])
