@@ -23,6 +23,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import threading
+import time
 from collections import OrderedDict
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -79,6 +80,10 @@ class StabilityGuard:
         self._lock = threading.Lock()
         self._slots = threading.BoundedSemaphore(max_pending)
         self._pool: ProcessPoolExecutor | None = None
+        self._worker_processes: dict[int, Any] = {}
+        """The current pool's worker processes, by PID, as seen after each submit: the pool's own table
+        may already be emptied by its management thread when a death is noticed, and their exit codes
+        are what the death event reports."""
         self._closed = False
         self.computed = 0
         """Analyses actually run (cache misses)."""
@@ -173,10 +178,14 @@ class StabilityGuard:
                 self._pool = self._new_pool()
             pool = self._pool
         try:
-            return pool.submit(fn, *args)
+            future = pool.submit(fn, *args)
         except BrokenProcessPool:
             self._replace(pool)
             raise Busy("the stability guard's worker had died and was restarted; nothing was changed, retry") from None
+        with self._lock:
+            if self._pool is pool:
+                self._worker_processes.update(getattr(pool, "_processes", None) or {})
+        return future
 
     def _wait(self, key: Hashable, future: Future[Any]) -> Any:
         try:
@@ -207,11 +216,16 @@ class StabilityGuard:
                 return
             self._pool = self._new_pool()
             self.replaced += 1
+            workers, self._worker_processes = self._worker_processes, {}
         # how its workers ended (the pool terminates the others once one died: SIGTERM); the pool's
-        # own thread may be reaping them right now, so give each a moment to report its code
+        # own thread may be reaping them right now (its waitpid wins, ours then reads no code until
+        # that thread has stored it), so give each a moment to report its code
         ended = []
-        for pid, process in dict(getattr(broken, "_processes", None) or {}).items():
+        for pid, process in workers.items():
             process.join(0.5)
+            deadline = time.monotonic() + 0.5
+            while process.exitcode is None and time.monotonic() < deadline:
+                time.sleep(0.01)
             if process.exitcode is not None:
                 ended.append(f"{pid} {exit_how(process.exitcode)}")
         broken.shutdown(wait=False, cancel_futures=True)
