@@ -488,11 +488,15 @@ class AssistController:
     (`controller_compute`) and a commit another (`controller_commit`).
     """
 
-    def __init__(self, config: AssistConfig, bicycle_tables: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """`bicycle_tables`: the bicycle law's tables already built (`PreparedConfig.bicycle_tables`), so a
-        controller started in that law builds none (scipy) itself."""
+    def __init__(self, config: AssistConfig | PreparedConfig) -> None:
+        """From a `PreparedConfig` (`prepare`'s result) the controller discretises nothing and builds
+        no table: the loop process starts its controller so, without scipy."""
+        prepared = config if isinstance(config, PreparedConfig) else None
+        config = prepared.config if prepared is not None else config
+        assert isinstance(config, AssistConfig)
         self._config = config
-        specs = block_specs(config)
+        specs: dict[str, list[SectionSpec]] | dict[str, list[SectionCoefficients]] = (
+            prepared.coefficients if prepared is not None else block_specs(config))
         names = [n for n in specs if BLOCK_INPUT[n] == _THETA] + [n for n in specs if BLOCK_INPUT[n] == _TORQUE]
         if [BLOCK_INPUT[n] for n in names].count(_THETA) != 4 or len(names) != 6:  # the plan's slots assume these
             raise AssertionError(f"expected 4 angle-fed and 2 torque-fed blocks, got {list(specs)}")
@@ -516,7 +520,7 @@ class AssistController:
         self._plan_law(config)
         self._bicycle: BicycleArrays | None = None
         self._bicycle_state = new_bicycle_state()
-        self._plan_bicycle(config, bicycle_tables)
+        self._plan_bicycle(config, prepared.bicycle_tables if prepared is not None else None)
         self._pending = False
 
     @property

@@ -73,41 +73,13 @@ from numpy.typing import NDArray
 from scipy import signal, stats
 
 from controller.models import g_m
+from controller.parameter_sets import PARAMETER_NAMES, Estimate
 from controller.params import PlantParams
 from controller.run_analysis import measured_frequency_response
 
 Array = NDArray[np.float64]
 
-PARAMETER_NAMES: tuple[str, ...] = (
-    "k_nm_per_rad",
-    "J_H_kgm2",
-    "C_H_nms_per_rad",
-    "f_H_nm",
-    "J_M_kgm2",
-    "C_M_nms_per_rad",
-    "f_M_nm",
-)
-"""The seven identified quantities, as named in the REST result and in `SimBike.true_parameters`."""
-
 # --- results ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """One identified parameter: its value and a 95 % interval (lo, hi), in the parameter's unit."""
-
-    value: float
-    ci95: tuple[float, float]
-
-    @property
-    def half_width(self) -> float:
-        return 0.5 * (self.ci95[1] - self.ci95[0])
-
-    def covers(self, truth: float) -> bool:
-        return self.ci95[0] <= truth <= self.ci95[1]
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"value": self.value, "ci95": [self.ci95[0], self.ci95[1]]}
 
 
 @dataclass(frozen=True)

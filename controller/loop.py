@@ -310,11 +310,7 @@ class LoopCore:
         on_event: Callable[[Event], None] | None = None,
         oscillation: OscillationConfig | None = OscillationConfig(),
     ) -> None:
-        if isinstance(config, PreparedConfig):  # the loop process: every table comes built, none is built here
-            self.controller = AssistController(config.config, config.bicycle_tables)
-            self.controller.reconfigure(config)
-        else:
-            self.controller = AssistController(config)
+        self.controller = AssistController(config)  # the loop process's config comes prepared: no scipy here
         self._needs_settle = True
         self.limiter = TorqueLimiter(limits)
         self.safety = SafetyState()

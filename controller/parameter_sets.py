@@ -10,7 +10,8 @@ bike is applied as `parameter_set.plant(running_config.plant.ideal)`.
 Built in: the paper's Table I with spring B (`TABLE_I`, Table I as printed), the same with spring
 A, and Table I's empty handlebar (J_R, C_R, f_R: the rig identified with no load). Identified
 sets come from `from_identification`; every set goes to and from a JSON-ready dict with the
-names of `controller.identification.PARAMETER_NAMES` (`as_dict`, `from_dict`, validated).
+names of `PARAMETER_NAMES` (`as_dict`, `from_dict`, validated); an identified value is an
+`Estimate` (controller/identification.py fits them).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from controller.identification import PARAMETER_NAMES, Estimate
 from controller.params import (
     SPRING_STIFFNESS_NM_PER_RAD,
     TABLE_I_IDEAL,
@@ -32,6 +32,36 @@ from controller.params import (
     PlantParams,
     SpringType,
 )
+
+PARAMETER_NAMES: tuple[str, ...] = (
+    "k_nm_per_rad",
+    "J_H_kgm2",
+    "C_H_nms_per_rad",
+    "f_H_nm",
+    "J_M_kgm2",
+    "C_M_nms_per_rad",
+    "f_M_nm",
+)
+"""The seven identified quantities, as named in the REST result and in `SimBike.true_parameters`."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One identified parameter: its value and a 95 % interval (lo, hi), in the parameter's unit."""
+
+    value: float
+    ci95: tuple[float, float]
+
+    @property
+    def half_width(self) -> float:
+        return 0.5 * (self.ci95[1] - self.ci95[0])
+
+    def covers(self, truth: float) -> bool:
+        return self.ci95[0] <= truth <= self.ci95[1]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"value": self.value, "ci95": [self.ci95[0], self.ci95[1]]}
+
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
 """A set's name: 1–64 characters, letters, digits, '_', '.', '-' (it appears in URLs and file names)."""

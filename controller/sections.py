@@ -27,7 +27,6 @@ from typing import Literal, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import cont2discrete
 
 from controller.kernels import kernel
 
@@ -135,6 +134,11 @@ def discretize_section(spec: SectionSpec, dt_s: float, method: DiscretizationMet
     dt_map = dt_s
     if method == "bilinear" and prewarp:
         dt_map = 2.0 * math.tan(0.5 * spec.omega_rad_s * dt_s) / spec.omega_rad_s
+    # imported here, not with the module: the loop process imports this module for its kernels and
+    # discretises nothing (configurations arrive prepared), and scipy.signal alone costs ≈ 0.3 s and
+    # a dozen scipy packages there
+    from scipy.signal import cont2discrete
+
     A, B, C, D = spec.continuous()
     Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, C, D), dt_map, method=method)
     coef = dict(
@@ -214,14 +218,16 @@ class DiscreteSection:
 
     __slots__ = ("coef", "dt_s", "method", "prewarp", "_c", "_x", "_row")
 
-    def __init__(self, spec: SectionSpec, dt_s: float, method: DiscretizationMethod, prewarp: bool = False,
-                 storage: SectionStorage | None = None) -> None:
+    def __init__(self, spec: SectionSpec | SectionCoefficients, dt_s: float, method: DiscretizationMethod,
+                 prewarp: bool = False, storage: SectionStorage | None = None) -> None:
+        """`spec` is discretised here (scipy), or given already discretised for these dt_s, method
+        and prewarp (`discretize`'s result: the loop process builds its controller from those)."""
         self.dt_s = dt_s
         self.method = method
         self.prewarp = prewarp
         self._c, self._x, self._row = storage if storage is not None else (*new_storage(1), 0)
         self._x[self._row, :] = 0.0
-        self._adopt(self.discretize(spec))
+        self._adopt(spec if isinstance(spec, SectionCoefficients) else self.discretize(spec))
 
     @property
     def spec(self) -> SectionSpec:
@@ -334,11 +340,15 @@ class DiscreteSection:
         self.last_input = u
 
 
+def _spec(section: SectionSpec | SectionCoefficients) -> SectionSpec:
+    return section.spec if isinstance(section, SectionCoefficients) else section
+
+
 class SectionCascade:
     """Sections in series, the filter blocks of the controller.
 
     Args:
-        specs: the continuous sections, input side first.
+        specs: the continuous sections, input side first (or their coefficients from `prepare`).
         dt_s: sample period, s.
         method: discretisation of every section but possibly the first.
         first_method: discretisation of the first section. Use "zoh" for a block fed by
@@ -355,7 +365,7 @@ class SectionCascade:
 
     def __init__(
         self,
-        specs: Sequence[SectionSpec],
+        specs: Sequence[SectionSpec] | Sequence[SectionCoefficients],
         dt_s: float,
         method: DiscretizationMethod = "bilinear",
         first_method: DiscretizationMethod | None = None,
@@ -366,8 +376,8 @@ class SectionCascade:
         methods = [first_method or method] + [method] * (len(specs) - 1)
         coef, state, start = storage if storage is not None else (*new_storage(len(specs)), 0)
         self._coef, self._state, self._start, self._stop = coef, state, start, start + len(specs)
-        self.sections = [
-            DiscreteSection(spec, dt_s, m, prewarp=spec.damping < PREWARP_BELOW_DAMPING, storage=(coef, state, start + i))
+        self.sections = [  # specs, or coefficients from a cascade's `prepare` with these arguments
+            DiscreteSection(spec, dt_s, m, prewarp=_spec(spec).damping < PREWARP_BELOW_DAMPING, storage=(coef, state, start + i))
             for i, (spec, m) in enumerate(zip(specs, methods))
         ]
 

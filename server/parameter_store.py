@@ -12,6 +12,10 @@ synced, and is then linked to its name (`os.link`, which fails if the name exist
 of one new name cannot both win) or, with `overwrite`, renamed over the old file (`os.replace`).
 A reader sees the old file or the new one, never a part.
 
+A change's `parameter_set` (server/loop/changes.py) is resolved here (`resolve_parameter_set`) and
+applied as a `SetPlant`: the model remembers which set it came from, so GET /api/config can name
+the set in force (`running_set_name`).
+
 The identification engine hands its results over through an `IdentificationLookup` (a run's id →
 `IdentifiedParameters`, None for no such run); `identified_set` turns one into a set to save.
 """
@@ -25,7 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from controller.assist import AssistConfig
 from controller.parameter_sets import BUILTIN, NAME_PATTERN, ParameterSet, from_identification
+from controller.params import PlantParams
 from server.errors import Conflict, Invalid, NotAvailable
 
 SUFFIX = ".json"
@@ -177,3 +183,65 @@ def _sync_directory(directory: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+# --- a set as the controller's model ---------------------------------------------------------
+
+SetResolver = Callable[[str], ParameterSet]
+"""A set's name → the set; raises NotAvailable for an unknown name (server.parameter_store)."""
+
+
+@dataclass(frozen=True)
+class SetPlant(PlantParams):
+    """The controller's model as taken from a named parameter set: a `PlantParams` that remembers
+    the set's name and its seven values (`plant_values`) as applied. `running_set_name` claims the
+    name only while the model still has those values (`with_spring` keeps the class, not the values)."""
+
+    parameter_set: str
+    set_values: tuple[tuple[str, float], ...]
+
+
+def plant_values(plant: PlantParams) -> dict[str, float]:
+    """The model's seven values by `controller.parameter_sets.PARAMETER_NAMES` name (k in N·m/rad,
+    J in kg·m², C in N·m·s/rad, f in N·m; the handlebar with its load, and the motor side)."""
+    return {
+        "k_nm_per_rad": plant.spring_stiffness_nm_per_rad,
+        "J_H_kgm2": plant.loaded.inertia_kgm2,
+        "C_H_nms_per_rad": plant.loaded.viscous_nms_per_rad,
+        "f_H_nm": plant.loaded.coulomb_nm,
+        "J_M_kgm2": plant.motor.inertia_kgm2,
+        "C_M_nms_per_rad": plant.motor.viscous_nms_per_rad,
+        "f_M_nm": plant.motor.coulomb_nm,
+    }
+
+
+def running_set_name(plant: PlantParams) -> str | None:
+    """The set the model is (GET /api/config `parameter_set`): the set last switched to while the
+    model still has its values, else the built-in set it equals (Table I with spring A after a
+    PATCH of "spring": "A" on Table I), else None (e.g. a spring change on an identified set)."""
+    values = plant_values(plant)
+    if isinstance(plant, SetPlant) and dict(plant.set_values) == values:
+        return plant.parameter_set
+    return next((name for name, builtin in BUILTIN.items() if builtin.values() == values), None)
+
+
+def with_parameter_set(cfg: AssistConfig, parameter_set: ParameterSet) -> AssistConfig:
+    """`cfg` with the model of `parameter_set` (`AssistConfig.with_model`: an unassisted target
+    follows the model, a chosen one stays)."""
+    plant = parameter_set.plant(cfg.plant.ideal)
+    return cfg.with_model(SetPlant(plant.loaded, plant.ideal, plant.motor, plant.spring_stiffness_nm_per_rad,
+                                   parameter_set.name, tuple(plant_values(plant).items())))
+
+
+def resolve_parameter_set(value: Any, resolve_set: SetResolver | None) -> ParameterSet:
+    """The set a change's `parameter_set` names; Invalid for an unknown name or no `resolve_set`."""
+    if isinstance(value, ParameterSet):
+        return value
+    if not isinstance(value, str):
+        raise Invalid(f"parameter_set must be the name of a parameter set, got {type(value).__name__}")
+    if resolve_set is None:
+        raise Invalid("parameter_set by name needs the parameter-set store, which this caller does not have")
+    try:
+        return resolve_set(value)
+    except NotAvailable as exc:  # an unknown name is a bad value of this field
+        raise Invalid(exc.detail) from None

@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from controller.identification import PARAMETER_NAMES
+from controller.parameter_sets import PARAMETER_NAMES
 from controller.parameter_sets import NAME_PATTERN, VALUE_RANGES
 
 NAME_FIELD = Field(pattern=NAME_PATTERN.pattern, description="1–64 characters: letters, digits, '_', '.', '-' (it is the file name).")

@@ -71,7 +71,8 @@ def run_report(duration_s: float = 12.0, out: Path = DEFAULT_OUT, seed: int = 0,
     from server.experiments.pool import SimPool
     from server.experiments.pooled import PooledRunner
     from server.experiments.runs import ExperimentRun, iso, software
-    from server.loop.changes import config_dict, guard
+    from server.loop.changes import config_dict
+    from server.loop.verdict import guard
 
     base, limits = initial_configs(Settings())
     specs = report_conditions(duration_s)

@@ -41,7 +41,8 @@ from server.errors import Invalid
 from server.experiments.offline import OfflineCondition, point_metrics, resolve, run_condition
 from server.experiments.pool import SimPool
 from server.experiments.runs import FINAL, iso, software
-from server.loop.changes import CONFIG_FIELDS, build_config, guard
+from server.loop.changes import CONFIG_FIELDS, build_config
+from server.loop.verdict import guard
 from server.loop.client import LoopClient
 from server.recording.run_file import RunPart, write_run
 

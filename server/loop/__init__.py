@@ -9,6 +9,8 @@
     shm.py       the shared memory: telemetry, timing, events, status, raw CAN frames
     messages.py  the command channel's messages and acknowledgements
     client.py    LoopClient: starts and supervises the process, sends commands, reads the rings
-    changes.py   turning a request into a configuration: validation and the stability guard
+    changes.py   turning a request into a configuration: validation, the GET /api/config body
+    verdict.py   the stability guard's analysis of a configuration and the refusal it gives
+    stability_guard.py  that analysis served cached, in a worker process off the server's GIL
     pump.py      the server-side reader that hands telemetry to recorders and capture
 """

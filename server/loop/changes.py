@@ -1,36 +1,26 @@
-"""A configuration change as the server judges it, before the loop sees it.
+"""A configuration change's fields: their validation and the configuration's body.
 
 `build_config` turns a request's fields into an `AssistConfig` and `LimiterConfig` (or
-`Invalid`); `guard` is the stability guard's analysis (served cached and off the server's GIL by
-`server.loop.stability_guard`); `config_dict` is the GET /api/config
-body. The same functions serve PATCH /api/config, the experiment engine and the live view's
-preview, so they cannot disagree.
-
-The guard accepts a configuration only if its discrete loop is stable on the free handlebar
-(the paper's loop, `controller.analysis.discrete_stability`) and everywhere in the declared
-envelope of the bike (`controller.robustness.robust_guard`: mass on the seat, tyre contact,
-the rider's arms or hands off, both springs, a sample of delay), and — for the bicycle law, the
-law meant for the road — everywhere in the rolling envelope (`controller.rolling_robustness`:
-speed, load, arms, the load estimate's error, a sample of delay); otherwise `Unstable` names
-the least-stable pole, and the envelope point where it was found, unless forced.
+`Invalid`); `config_dict` is the GET /api/config body. The same functions serve PATCH
+/api/config, the experiment engine, the live view's preview and the loop process's status, so
+they cannot disagree. Whether a change is stable is the guard's (server/loop/verdict.py); which
+parameter set a change names is the store's (server/parameter_store.py). Nothing here imports
+an analysis: the loop process imports this module (README: no scipy in the loop process).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
-from typing import Any, Callable
+from dataclasses import replace
+from typing import Any
 
-from controller.analysis import PoleReport, discrete_stability
-from controller.robustness import DEFAULT_ENVELOPE, Envelope, RobustReport, robust_guard
-from controller.rolling_robustness import RollingReport, rolling_guard
 from controller.assist import AssistConfig, AssistMode
 from controller.conditions import TUNING_FIELDS
 from controller.limiter import LimiterConfig
-from controller.parameter_sets import BUILTIN, ParameterSet
 from controller.params import PlantParams, SpringType
 from controller.qfilter import QVariant
-from server.errors import Invalid, NotAvailable, Unstable
+from server.errors import Invalid
+from server.parameter_store import SetResolver, plant_values, resolve_parameter_set, running_set_name, with_parameter_set
 
 LAW_FIELDS: tuple[str, ...] = ("omega_c_hz", "proportional_gain", *TUNING_FIELDS)
 """Numeric fields of `AssistConfig` a change may set by name (their ranges: AssistConfig)."""
@@ -57,65 +47,6 @@ parameter-set store) or as a `ParameterSet` already resolved; or, from the serve
 its values, its name if it had one, the target untouched). Not in CONFIG_FIELDS: a name means
 nothing without the store, so it is not a field that can be sent back from the GET body as is."""
 
-SetResolver = Callable[[str], ParameterSet]
-"""A set's name → the set; raises NotAvailable for an unknown name (server.parameter_store)."""
-
-
-@dataclass(frozen=True)
-class SetPlant(PlantParams):
-    """The controller's model as taken from a named parameter set: a `PlantParams` that remembers
-    the set's name and its seven values (`plant_values`) as applied. `running_set_name` claims the
-    name only while the model still has those values (`with_spring` keeps the class, not the values)."""
-
-    parameter_set: str
-    set_values: tuple[tuple[str, float], ...]
-
-
-def plant_values(plant: PlantParams) -> dict[str, float]:
-    """The model's seven values by `controller.identification.PARAMETER_NAMES` name (k in N·m/rad,
-    J in kg·m², C in N·m·s/rad, f in N·m; the handlebar with its load, and the motor side)."""
-    return {
-        "k_nm_per_rad": plant.spring_stiffness_nm_per_rad,
-        "J_H_kgm2": plant.loaded.inertia_kgm2,
-        "C_H_nms_per_rad": plant.loaded.viscous_nms_per_rad,
-        "f_H_nm": plant.loaded.coulomb_nm,
-        "J_M_kgm2": plant.motor.inertia_kgm2,
-        "C_M_nms_per_rad": plant.motor.viscous_nms_per_rad,
-        "f_M_nm": plant.motor.coulomb_nm,
-    }
-
-
-def running_set_name(plant: PlantParams) -> str | None:
-    """The set the model is (GET /api/config `parameter_set`): the set last switched to while the
-    model still has its values, else the built-in set it equals (Table I with spring A after a
-    PATCH of "spring": "A" on Table I), else None (e.g. a spring change on an identified set)."""
-    values = plant_values(plant)
-    if isinstance(plant, SetPlant) and dict(plant.set_values) == values:
-        return plant.parameter_set
-    return next((name for name, builtin in BUILTIN.items() if builtin.values() == values), None)
-
-
-def with_parameter_set(cfg: AssistConfig, parameter_set: ParameterSet) -> AssistConfig:
-    """`cfg` with the model of `parameter_set` (`AssistConfig.with_model`: an unassisted target
-    follows the model, a chosen one stays)."""
-    plant = parameter_set.plant(cfg.plant.ideal)
-    return cfg.with_model(SetPlant(plant.loaded, plant.ideal, plant.motor, plant.spring_stiffness_nm_per_rad,
-                                   parameter_set.name, tuple(plant_values(plant).items())))
-
-
-def resolve_parameter_set(value: Any, resolve_set: SetResolver | None) -> ParameterSet:
-    """The set a change's `parameter_set` names; Invalid for an unknown name or no `resolve_set`."""
-    if isinstance(value, ParameterSet):
-        return value
-    if not isinstance(value, str):
-        raise Invalid(f"parameter_set must be the name of a parameter set, got {type(value).__name__}")
-    if resolve_set is None:
-        raise Invalid("parameter_set by name needs the parameter-set store, which this caller does not have")
-    try:
-        return resolve_set(value)
-    except NotAvailable as exc:  # an unknown name is a bad value of this field
-        raise Invalid(exc.detail) from None
-
 
 def resolved_changes(changes: dict[str, Any], resolve_set: SetResolver | None) -> dict[str, Any]:
     """`changes` with a `parameter_set` name replaced by the set (for a caller of `build_config`
@@ -123,6 +54,7 @@ def resolved_changes(changes: dict[str, Any], resolve_set: SetResolver | None) -
     if PARAMETER_SET not in changes:
         return changes
     return {**changes, PARAMETER_SET: resolve_parameter_set(changes[PARAMETER_SET], resolve_set)}
+
 
 _MODES: tuple[str, ...] = tuple(mode.value for mode in AssistMode)
 _SPRINGS: tuple[str, ...] = tuple(spring.value for spring in SpringType)
@@ -220,98 +152,3 @@ def config_dict(cfg: AssistConfig, limits: LimiterConfig, stable: bool | None, f
     }
 
 
-def pole_detail(report: PoleReport, sample_hz: float | None) -> dict[str, Any]:
-    """The least-stable pole of a report as plain data (z-plane or s-plane, and as Hz/damping)."""
-    re, im = report.least_stable
-    return {
-        "pole": [re, im],
-        "abs": math.hypot(re, im),
-        "freq_hz": report.least_stable_freq_hz,
-        "damping": report.least_stable_damping,
-        "stability_margin": report.stability_margin,
-        "plane": "z" if sample_hz else "s",
-    }
-
-
-def pole_report_dict(report: PoleReport, sample_hz: float | None = None) -> dict[str, Any]:
-    """GET /api/analysis/stability body for one loop (`sample_hz` given for the discrete loop)."""
-    body: dict[str, Any] = {
-        "poles": [[float(r), float(i)] for r, i in report.poles],
-        "stable": report.stable,
-        "least_stable": pole_detail(report, sample_hz),
-        "stability_margin": report.stability_margin,
-        "rigid_body_poles": report.rigid_body_poles,
-    }
-    if sample_hz is not None:
-        body["sample_hz"] = sample_hz
-        body["max_abs"] = max(math.hypot(r, i) for r, i in report.poles) if report.poles else 0.0
-    return body
-
-
-@dataclass(frozen=True)
-class GuardVerdict:
-    """The guard's analysis of one configuration: the free handlebar and the envelope."""
-
-    free: PoleReport
-    robust: RobustReport
-    rolling: RollingReport | None = None
-    """The rolling envelope's verdict, for the bicycle law (None for the standstill laws)."""
-
-    @property
-    def stable(self) -> bool:
-        return self.free.stable and self.robust.stable_everywhere and (self.rolling is None or self.rolling.stable_everywhere)
-
-    def describe(self) -> str:
-        """One line for a person: the least stable of the free handlebar and the envelope's worst point."""
-        re, im = self.free.least_stable
-        free = f"free handlebar |z| = {math.hypot(re, im):.6f} at {self.free.least_stable_freq_hz:.2f} Hz"
-        worst = self.robust.worst
-        text = f"{free}; envelope worst margin ρ = {worst.margin:.3f} at {worst.point.as_dict()}"
-        if self.rolling is not None:
-            rolling = self.rolling.worst
-            text += (f"; rolling envelope worst margin {rolling.margin_per_s:+.3f} 1/s at {rolling.speed_m_s:g} m/s, "
-                     f"{rolling.load_kg:g} kg, {'hands off' if rolling.hands_off else 'arms on'}")
-        return text
-
-
-def refusal(verdict: GuardVerdict, sample_hz: float, what: str, **context: Any) -> Unstable:
-    """The guard's 409 detail: which loop failed, its least-stable pole, and how to apply it anyway."""
-    rolling_failed = verdict.rolling is not None and not verdict.rolling.stable_everywhere
-    if not verdict.free.stable:
-        least = pole_detail(verdict.free, sample_hz)
-        where = "on the free handlebar"
-        pole_text = (f"z = {least['pole'][0]:.6f}{least['pole'][1]:+.6f}j, |z| = {least['abs']:.6f}, "
-                     f"{least['freq_hz']:.2f} Hz, damping {least['damping']:.4f}")
-        envelope_point = None
-    elif verdict.robust.stable_everywhere and rolling_failed:
-        assert verdict.rolling is not None
-        point = verdict.rolling.worst.as_dict()
-        least = {"sigma_per_s": point["sigma_assisted_per_s"], "freq_hz": point["worst_mode_hz"],
-                 "sigma_off_per_s": point["sigma_off_per_s"], "sigma_fast_per_s": point["sigma_fast_per_s"]}
-        envelope_point = point
-        where = (f"on the rolling bike at {point['speed_m_s']:g} m/s, {point['load_kg']:g} kg "
-                 f"({'hands off' if verdict.rolling.worst.hands_off else 'arms on'}, the observer at "
-                 f"{point['observer_load_kg']} kg, {point['delay_samples']} sample(s) of delay)")
-        pole_text = f"margin {point['margin_per_s']:+.3f} 1/s"
-    else:
-        worst = verdict.robust.worst.as_dict()
-        least = dict(worst["pole"])
-        envelope_point = worst["point"]
-        where = f"on the bike's envelope at {envelope_point}"
-        pole_text = f"{least}"
-    return Unstable({
-        "message": (f"refused: {what} would be unstable {where} (least-stable pole {pole_text}); "
-                    'send "force": true to apply anyway'),
-        "least_stable_pole": least,
-        "envelope_point": envelope_point,
-        "robust": verdict.robust.as_dict(with_grid=False),
-        "rolling": verdict.rolling.as_dict() if verdict.rolling is not None else None,
-        **context,
-    })
-
-
-def guard(cfg: AssistConfig, envelope: Envelope = DEFAULT_ENVELOPE) -> GuardVerdict:
-    """The guard's analysis (≈ 0.1 s with one BLAS thread; the bicycle law's rolling envelope ≈ 1 s
-    more): the free handlebar, the envelope, and the rolling envelope for the bicycle law."""
-    rolling = rolling_guard(cfg) if cfg.mode is AssistMode.BICYCLE else None
-    return GuardVerdict(discrete_stability(cfg), robust_guard(cfg, envelope), rolling)

@@ -1,6 +1,6 @@
 """The stability guard as a service: cached verdicts, computed in a worker process of its own.
 
-Every configuration change is judged by `server.loop.changes.guard` (the free handlebar and a
+Every configuration change is judged by `server.loop.verdict.guard` (the free handlebar and a
 search over the bike's envelope: ≈ 380 small eigenvalue problems, 0.1 s on a quiet core and
 0.5 s on a busy one). Run in the server, that is Python holding the server's GIL for most of
 the time, so a tuning session (a slider sending a PATCH per step) slowed the e-stop, the view
@@ -33,7 +33,7 @@ from typing import Any, Callable, Hashable
 from controller.assist import AssistConfig
 from controller.robustness import DEFAULT_ENVELOPE, FULL_SEARCH, GUARD_SEARCH, Envelope, RobustReport, SearchSettings, robust_stability
 from server.errors import Busy
-from server.loop.changes import GuardVerdict, guard, refusal
+from server.loop.verdict import GuardVerdict, guard, refusal
 from server.worker_exit import become_background_worker, exit_how
 
 DEFAULT_CACHE_SIZE = 256

@@ -216,3 +216,35 @@ def test_small_retune_moves_nothing_even_with_transients_in_the_filters(new_fc: 
     steps = np.abs(np.diff(estimates))
     normal = np.max(steps[switch_k - 500 : switch_k - 1])
     assert steps[switch_k - 1] < 1.5 * normal
+
+
+@pytest.mark.parametrize("mode", [AssistMode.DOB, AssistMode.BICYCLE])
+def test_a_controller_built_from_a_prepared_config_discretises_nothing_and_equals_one_that_did(
+        mode: AssistMode, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop process builds its controller from `prepare`'s result: the same arrays, bit for bit,
+    as a controller that discretised the configuration itself, and no call into scipy (the
+    discretisation and the bicycle law's table are made to fail here)."""
+    import controller.assist as assist
+    import controller.sections as sections
+
+    config = AssistConfig(omega_c_hz=3.0, mode=mode)
+    direct = AssistController(config)
+    prepared = AssistController(AssistConfig()).prepare(config)
+
+    def refused(*_: object) -> None:
+        raise AssertionError("scipy called while building from a prepared config")
+
+    monkeypatch.setattr(sections, "discretize_section", refused)
+    monkeypatch.setattr(assist, "_bicycle_tables", refused)
+    built = AssistController(prepared)
+    for name in ("coef", "state", "bounds", "plan"):
+        np.testing.assert_array_equal(getattr(built.arrays, name), getattr(direct.arrays, name))
+    assert (built.bicycle_arrays is None) == (mode is not AssistMode.BICYCLE)
+    if built.bicycle_arrays is not None and direct.bicycle_arrays is not None:
+        np.testing.assert_array_equal(built.bicycle_arrays.parameters, direct.bicycle_arrays.parameters)
+        np.testing.assert_array_equal(built.bicycle_arrays.table, direct.bicycle_arrays.table)
+    for theta in (0.0, 0.01, 0.02):
+        a, b = built.compute(theta), direct.compute(theta)
+        assert a == b
+        built.commit(a.motor_torque_cmd_nm)
+        direct.commit(b.motor_torque_cmd_nm)

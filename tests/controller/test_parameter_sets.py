@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from controller.identification import PARAMETER_NAMES, Estimate
+from controller.parameter_sets import PARAMETER_NAMES, Estimate
 from controller.parameter_sets import (
     BUILTIN,
     TABLE_I,

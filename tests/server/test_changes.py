@@ -31,19 +31,15 @@ from controller.assist import (
     AssistMode,
 )
 from controller.limiter import SAFE_RAMP_MAX_S, TORQUE_LIMIT_CEILING_NM, LimiterConfig
+from controller.parameter_sets import BUILTIN
 from controller.params import TABLE_I_IDEAL, SpringType
 from controller.qfilter import QVariant
-from server.errors import Invalid, Unstable
-from server.loop.changes import (
-    CONFIG_FIELDS,
-    LAW_FIELDS,
-    build_config,
-    config_dict,
-    guard,
-    pole_detail,
-    pole_report_dict,
-)
+from server.errors import Invalid, NotAvailable, Unstable
+from server.api.routers.analysis import pole_report_dict
+from server.loop.changes import CONFIG_FIELDS, LAW_FIELDS, PARAMETER_SET, build_config, config_dict, resolved_changes
 from server.loop.stability_guard import StabilityGuard
+from server.loop.verdict import guard, pole_detail
+from server.parameter_store import plant_values, resolve_parameter_set, running_set_name, with_parameter_set
 
 check_stability = StabilityGuard(workers=0, cache_size=0).check
 """The guard's check as the server runs it (server.loop.stability_guard), in this process."""
@@ -254,19 +250,6 @@ def test_pole_bodies_are_the_reports_numbers() -> None:
 
 # --- parameter sets in a change ------------------------------------------------------------------
 
-from dataclasses import replace as _replace  # noqa: E402
-
-from controller.parameter_sets import BUILTIN  # noqa: E402
-from server.errors import NotAvailable  # noqa: E402
-from server.loop.changes import (  # noqa: E402
-    PARAMETER_SET,
-    plant_values,
-    resolve_parameter_set,
-    resolved_changes,
-    running_set_name,
-    with_parameter_set,
-)
-
 NO_LOAD = BUILTIN["table_I_no_load"]
 
 
@@ -334,9 +317,9 @@ def test_the_set_is_applied_first_and_a_spring_sent_with_it_wins() -> None:
 def test_a_model_equal_to_a_builtin_set_is_named_after_it_and_an_edited_one_is_not() -> None:
     assert running_set_name(BASE.plant) == "table_I"
     assert running_set_name(BASE.with_spring("A").plant) == "table_I_spring_A"
-    edited = _replace(BASE.plant, spring_stiffness_nm_per_rad=BASE.plant.spring_stiffness_nm_per_rad * 1.01)
+    edited = replace(BASE.plant, spring_stiffness_nm_per_rad=BASE.plant.spring_stiffness_nm_per_rad * 1.01)
     assert running_set_name(edited) is None
-    renamed = with_parameter_set(BASE, _replace(NO_LOAD, name="mine"))
+    renamed = with_parameter_set(BASE, replace(NO_LOAD, name="mine"))
     assert running_set_name(renamed.plant) == "mine"
     assert running_set_name(renamed.with_spring("A").plant) is None or running_set_name(renamed.with_spring("A").plant) != "mine"
 

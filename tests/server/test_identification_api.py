@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.identification import PARAMETER_NAMES
+from controller.parameter_sets import PARAMETER_NAMES
 from server.recording.mcap import read_mcap
 from tests.server.conftest import LiveServer, start_server, test_settings
 

@@ -7,7 +7,8 @@ import io
 import numpy as np
 from matplotlib.image import imread
 
-from controller.identification import Estimate, Recording, fit_handlebar, fit_spring, motor_to_handlebar_response
+from controller.identification import Recording, fit_handlebar, fit_spring, motor_to_handlebar_response
+from controller.parameter_sets import Estimate
 from controller.identification_protocols import HandlebarProtocol, SpringProtocol
 from controller.parameter_sets import BUILTIN, TABLE_I
 from controller.params import TABLE_I_IDEAL

@@ -454,3 +454,42 @@ def test_a_forced_unstable_assist_on_the_simulated_bike_trips_the_oscillation_mo
         assert any(e["kind"] == "config_forced" for e in client.status_snapshot()["events"])
     finally:
         client.stop()
+
+
+def _imported_modules(importtime_stderr: str) -> set[str]:
+    """Module names from `-X importtime` lines ("import time: self | cumulative | name")."""
+    return {line.rsplit("|", 1)[1].strip() for line in importtime_stderr.splitlines()
+            if line.startswith("import time:") and line.count("|") == 2}
+
+
+def _scipy_packages(modules: set[str]) -> set[str]:
+    return {m.split(".")[1] for m in modules if m.startswith("scipy.") and not m.split(".")[1].startswith("_")}
+
+
+def test_the_loop_process_imports_no_analysis_and_no_scipy_beyond_what_numba_loads(
+        capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop process (README: "no scipy") imports none of the server's analysis (the guard,
+    the envelopes, identification) and no scipy package of its own: numba, which the kernels need,
+    imports scipy's root and its BLAS bindings (scipy.linalg) whenever scipy is installed, so that
+    much is the floor — measured here from a bare `import numba` in the same environment.
+    Read from the real process: it inherits this test's stderr, where PYTHONPROFILEIMPORTTIME makes
+    the interpreter write every import."""
+    import subprocess
+    import sys
+
+    floor = subprocess.run([sys.executable, "-X", "importtime", "-c", "import numba, numba.np.arraymath"],
+                           capture_output=True, text=True, check=True).stderr
+    numba_scipy = _scipy_packages(_imported_modules(floor))
+    capfd.readouterr()
+    monkeypatch.setenv("PYTHONPROFILEIMPORTTIME", "1")
+    client = _client()  # no e-stop port: the only child is the loop process
+    try:
+        _ticks(client, 50)
+    finally:
+        client.stop()
+    loop_modules = _imported_modules(capfd.readouterr().err)
+    assert "server.loop.engine" in loop_modules, "the loop process's imports were not captured"
+    heavy = {"controller.analysis", "controller.robustness", "controller.rolling_robustness",
+             "controller.identification", "controller.run_analysis", "server.loop.verdict"}
+    assert not heavy & loop_modules
+    assert _scipy_packages(loop_modules) <= numba_scipy, sorted(_scipy_packages(loop_modules) - numba_scipy)

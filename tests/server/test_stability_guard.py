@@ -17,7 +17,7 @@ import pytest
 from controller.assist import AssistConfig, AssistMode
 from server.errors import Busy, Unstable
 from server.loop import stability_guard as sg
-from server.loop.changes import guard
+from server.loop.verdict import guard
 from server.worker_exit import WORKER_NICE
 from tests.server.conftest import start_server, test_settings
 from tests.server.processes import alive, wait_for

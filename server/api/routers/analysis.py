@@ -15,7 +15,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
 from pydantic import ValidationError
 
-from controller.analysis import closed_loop, frequency_response, pole_report, stability, target_match
+from controller.analysis import PoleReport, closed_loop, frequency_response, pole_report, stability, target_match
 from controller.assist import (
     FRICTION_COMPENSATION_RANGE_NM,
     INJECTED_DAMPING_RANGE_NMS_PER_RAD,
@@ -43,7 +43,8 @@ from server.api.responses import CROSS_FIELD_422, refusals
 from server.api.schemas import FrequencyResponseOut, RobustnessOut, StabilityOut
 from server.errors import Invalid
 from server.api.routers.parameter_sets import OptionalStoreDep
-from server.loop.changes import PARAMETER_SET, build_config, pole_report_dict
+from server.loop.changes import PARAMETER_SET, build_config
+from server.loop.verdict import pole_detail
 
 router = APIRouter(prefix="/api/analysis", tags=["analysis"])
 
@@ -124,6 +125,21 @@ def _finite(values: list[float]) -> list[float | None]:
 def _identity(cfg: AssistConfig) -> dict[str, Any]:
     return {"omega_c_hz": cfg.omega_c_hz, "spring": cfg.spring, "assist_mode": cfg.mode.value,
             "target_inertia_kgm2": cfg.target_inertia_kgm2, "target_damping_nms_per_rad": cfg.target_damping_nms_per_rad}
+
+
+def pole_report_dict(report: PoleReport, sample_hz: float | None = None) -> dict[str, Any]:
+    """GET /api/analysis/stability body for one loop (`sample_hz` given for the discrete loop)."""
+    body: dict[str, Any] = {
+        "poles": [[float(r), float(i)] for r, i in report.poles],
+        "stable": report.stable,
+        "least_stable": pole_detail(report, sample_hz),
+        "stability_margin": report.stability_margin,
+        "rigid_body_poles": report.rigid_body_poles,
+    }
+    if sample_hz is not None:
+        body["sample_hz"] = sample_hz
+        body["max_abs"] = max(math.hypot(r, i) for r, i in report.poles) if report.poles else 0.0
+    return body
 
 
 @router.get(

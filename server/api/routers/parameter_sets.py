@@ -20,9 +20,8 @@ from server.api.deps import LoopDep, WriteAuth
 from server.api.parameter_set_schemas import DeletedOut, ParameterSetIn, ParameterSetListOut, ParameterSetOut
 from server.api.schemas import RefusedOut
 from server.errors import Conflict, Invalid
-from server.loop.changes import plant_values
 from server.loop.client import LoopClient
-from server.parameter_store import ParameterStore, identified_set
+from server.parameter_store import ParameterStore, identified_set, plant_values
 
 router = APIRouter(prefix="/api/parameter-sets", tags=["parameter sets"])
 
