@@ -64,7 +64,7 @@ from controller.params import (
     TABLE_I_LOAD_MASS_KG,
     TABLE_I_LOADED,
     TABLE_I_MOTOR,
-    MotorParams,
+    AxisParams,
     SpringType,
     handlebar_for_mass,
 )
@@ -433,7 +433,7 @@ class SteerDrive:
     """
 
     spring_stiffness_nm_per_rad: float
-    motor: MotorParams
+    motor: AxisParams
     steer_viscous_nms_per_rad: float
     steer_coulomb_nm: float
 

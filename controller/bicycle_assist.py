@@ -167,10 +167,10 @@ def bicycle_tables(spring_nm_per_rad: float, motor_inertia_kgm2: float, motor_vi
     from controller.bicycle import SteerDrive, canonical, coupled_state_space, loaded_bicycle
     from controller.bicycle import parameter_set as bicycle_parameter_set
     from controller.models import zoh
-    from controller.params import MotorParams, handlebar_for_mass
+    from controller.params import AxisParams, handlebar_for_mass
 
     pset = bicycle_parameter_set(parameter_set)
-    motor = MotorParams(motor_inertia_kgm2, motor_viscous_nms_per_rad, 0.0)
+    motor = AxisParams(motor_inertia_kgm2, motor_viscous_nms_per_rad, 0.0)
     cans = {m: canonical(loaded_bicycle(pset, m)) for m in LOAD_GRID_KG}
     table = np.zeros(len(SPEED_GRID_M_S) * len(LOAD_GRID_KG) * POINT_SIZE)
     c = np.zeros((N_Y, N_X))

@@ -17,13 +17,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
-from controller.params import HandlebarParams, PlantParams
+from controller.params import AxisParams, PlantParams
 from controller.sections import Matrix, SectionSpec
 
 Complex = NDArray[np.complex128]
 
 
-def handlebar_poly(s: Complex, bar: HandlebarParams, k: float) -> Complex:
+def handlebar_poly(s: Complex, bar: AxisParams, k: float) -> Complex:
     """P(s) = J s² + C s + k of one side, N·m/rad."""
     return bar.inertia_kgm2 * s**2 + bar.viscous_nms_per_rad * s + k
 

@@ -27,8 +27,7 @@ from controller.params import (
     TABLE_I_LOAD_MASS_KG,
     TABLE_I_LOADED,
     TABLE_I_MOTOR,
-    HandlebarParams,
-    MotorParams,
+    AxisParams,
     PlantParams,
     SpringType,
 )
@@ -103,8 +102,8 @@ class ParameterSet:
 
     name: str
     spring_stiffness_nm_per_rad: float
-    loaded: HandlebarParams
-    motor: MotorParams
+    loaded: AxisParams
+    motor: AxisParams
     mass_kg: float | None = None
     description: str = ""
     source: str = "user"
@@ -146,7 +145,7 @@ class ParameterSet:
             "f_M_nm": self.motor.coulomb_nm,
         }
 
-    def plant(self, ideal: HandlebarParams) -> PlantParams:
+    def plant(self, ideal: AxisParams) -> PlantParams:
         """The controller's model for this bike with the target handlebar `ideal` (G_R)."""
         return PlantParams(loaded=self.loaded, ideal=ideal, motor=self.motor, spring_stiffness_nm_per_rad=self.spring_stiffness_nm_per_rad)
 
@@ -185,8 +184,8 @@ class ParameterSet:
             return cls(
                 name=data["name"],
                 spring_stiffness_nm_per_rad=float(data["k_nm_per_rad"]),
-                loaded=HandlebarParams(float(data["J_H_kgm2"]), float(data["C_H_nms_per_rad"]), float(data["f_H_nm"])),
-                motor=MotorParams(float(data["J_M_kgm2"]), float(data["C_M_nms_per_rad"]), float(data["f_M_nm"])),
+                loaded=AxisParams(float(data["J_H_kgm2"]), float(data["C_H_nms_per_rad"]), float(data["f_H_nm"])),
+                motor=AxisParams(float(data["J_M_kgm2"]), float(data["C_M_nms_per_rad"]), float(data["f_M_nm"])),
                 mass_kg=None if data.get("mass_kg") is None else data["mass_kg"],
                 description=data.get("description", ""),
                 source=data.get("source", "user"),
@@ -239,8 +238,8 @@ def from_identification(
     return ParameterSet(
         name=name,
         spring_stiffness_nm_per_rad=values["k_nm_per_rad"],
-        loaded=HandlebarParams(values["J_H_kgm2"], values["C_H_nms_per_rad"], values["f_H_nm"]),
-        motor=MotorParams(values["J_M_kgm2"], values["C_M_nms_per_rad"], values["f_M_nm"]),
+        loaded=AxisParams(values["J_H_kgm2"], values["C_H_nms_per_rad"], values["f_H_nm"]),
+        motor=AxisParams(values["J_M_kgm2"], values["C_M_nms_per_rad"], values["f_M_nm"]),
         mass_kg=mass_kg,
         description=description,
         source="identified",
@@ -249,7 +248,7 @@ def from_identification(
     )
 
 
-def _table_i(name: str, spring: SpringType, loaded: HandlebarParams, mass_kg: float, description: str) -> ParameterSet:
+def _table_i(name: str, spring: SpringType, loaded: AxisParams, mass_kg: float, description: str) -> ParameterSet:
     return ParameterSet(name=name, spring_stiffness_nm_per_rad=SPRING_STIFFNESS_NM_PER_RAD[spring], loaded=loaded,
                         motor=TABLE_I_MOTOR, mass_kg=mass_kg, description=description, source="paper")
 

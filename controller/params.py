@@ -39,13 +39,18 @@ TABLE_I_LOAD_MASS_KG = 10.0
 
 
 @dataclass(frozen=True)
-class HandlebarParams:
-    """One handlebar-side configuration: the axis with whatever sits on the front seat.
+class AxisParams:
+    """One axis on either side of the spring: the handlebar (with whatever sits on the front seat) or
+    the motor (rotor, gear and spring holder), referred to the handlebar axis.
+
+    Both sides are the same three numbers under the same rules, so they are one class; which side
+    an instance is says where it is held (`PlantParams.loaded`, `.ideal`, `.motor`; the TABLE_I_*
+    values below).
 
     Attributes:
-        inertia_kgm2: moment of inertia about the steering axis, kg·m².
-        viscous_nms_per_rad: viscous friction coefficient, N·m·s/rad.
-        coulomb_nm: dry (Coulomb) friction torque, N·m (used by the simulated bike only).
+        inertia_kgm2: moment of inertia about the steering axis (J_H, J_R, J_M), kg·m².
+        viscous_nms_per_rad: viscous friction coefficient (C_H, C_R, C_M), N·m·s/rad.
+        coulomb_nm: dry (Coulomb) friction torque (f_H, f_R, f_M), N·m (used by the simulated bike only).
     """
 
     inertia_kgm2: float
@@ -58,33 +63,13 @@ class HandlebarParams:
         _require_non_negative("coulomb_nm", self.coulomb_nm)
 
 
-@dataclass(frozen=True)
-class MotorParams:
-    """Motor side of the spring: rotor, gear and spring holder referred to the handlebar axis.
-
-    Attributes:
-        inertia_kgm2: J_M, kg·m².
-        viscous_nms_per_rad: C_M, N·m·s/rad.
-        coulomb_nm: f_M, N·m.
-    """
-
-    inertia_kgm2: float
-    viscous_nms_per_rad: float
-    coulomb_nm: float
-
-    def __post_init__(self) -> None:
-        _require_positive("inertia_kgm2", self.inertia_kgm2)
-        _require_non_negative("viscous_nms_per_rad", self.viscous_nms_per_rad)
-        _require_non_negative("coulomb_nm", self.coulomb_nm)
-
-
-TABLE_I_LOADED = HandlebarParams(inertia_kgm2=0.783815, viscous_nms_per_rad=0.340948, coulomb_nm=0.269411)
+TABLE_I_LOADED = AxisParams(inertia_kgm2=0.783815, viscous_nms_per_rad=0.340948, coulomb_nm=0.269411)
 """J_H, C_H, f_H: the handlebar with the 10 kg load on the front seat."""
 
-TABLE_I_IDEAL = HandlebarParams(inertia_kgm2=0.022394, viscous_nms_per_rad=0.006992, coulomb_nm=0.009039)
+TABLE_I_IDEAL = AxisParams(inertia_kgm2=0.022394, viscous_nms_per_rad=0.006992, coulomb_nm=0.009039)
 """J_R, C_R, f_R: the handlebar without the load, the dynamics the assist must recover."""
 
-TABLE_I_MOTOR = MotorParams(inertia_kgm2=0.002975, viscous_nms_per_rad=0.002530, coulomb_nm=0.095591)
+TABLE_I_MOTOR = AxisParams(inertia_kgm2=0.002975, viscous_nms_per_rad=0.002530, coulomb_nm=0.095591)
 """J_M, C_M, f_M of Table I."""
 
 
@@ -99,9 +84,9 @@ class PlantParams:
         spring_stiffness_nm_per_rad: k, N·m/rad.
     """
 
-    loaded: HandlebarParams
-    ideal: HandlebarParams
-    motor: MotorParams
+    loaded: AxisParams
+    ideal: AxisParams
+    motor: AxisParams
     spring_stiffness_nm_per_rad: float
 
     def __post_init__(self) -> None:
@@ -144,9 +129,9 @@ J_H − J_R to the handlebar inertia, so that 0 kg and 10 kg reproduce Table I."
 
 def handlebar_for_mass(
     mass_kg: float,
-    ideal: HandlebarParams = TABLE_I_IDEAL,
-    loaded_10kg: HandlebarParams = TABLE_I_LOADED,
-) -> HandlebarParams:
+    ideal: AxisParams = TABLE_I_IDEAL,
+    loaded_10kg: AxisParams = TABLE_I_LOADED,
+) -> AxisParams:
     """Handlebar parameters for a front-seat load of `mass_kg` (0 … 40 kg).
 
     The inertia is the empty handlebar plus a point mass at `LOAD_RADIUS_M`
@@ -157,7 +142,7 @@ def handlebar_for_mass(
     if not math.isfinite(mass_kg) or mass_kg < 0.0 or mass_kg > 40.0:
         raise ValueError(f"front-seat mass must be within 0…40 kg, got {mass_kg!r}")
     fraction = mass_kg / TABLE_I_LOAD_MASS_KG
-    return HandlebarParams(
+    return AxisParams(
         inertia_kgm2=ideal.inertia_kgm2 + mass_kg * LOAD_RADIUS_M**2,
         viscous_nms_per_rad=ideal.viscous_nms_per_rad
         + fraction * (loaded_10kg.viscous_nms_per_rad - ideal.viscous_nms_per_rad),

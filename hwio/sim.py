@@ -57,8 +57,7 @@ from controller.params import (
     TABLE_I_IDEAL,
     TABLE_I_LOADED,
     TABLE_I_MOTOR,
-    HandlebarParams,
-    MotorParams,
+    AxisParams,
     SpringType,
     handlebar_for_mass,
 )
@@ -209,7 +208,7 @@ class SimConfig:
         return SPRING_STIFFNESS_NM_PER_RAD[SpringType(self.spring)]
 
     @property
-    def handlebar(self) -> HandlebarParams:
+    def handlebar(self) -> AxisParams:
         return handlebar_for_mass(self.mass_kg, TABLE_I_IDEAL, TABLE_I_LOADED)
 
     def as_dict(self) -> dict[str, Any]:
@@ -363,8 +362,8 @@ class SimBike(BikeIO):
                                      config.dt_s)
         st, p = self._state, self._params
         bar = config.handlebar
-        self._bar: HandlebarParams = bar
-        self._motor: MotorParams = TABLE_I_MOTOR
+        self._bar: AxisParams = bar
+        self._motor: AxisParams = TABLE_I_MOTOR
         self._k = config.stiffness_nm_per_rad
         was_rolling = previous is not None and previous.rolling
         if config.rolling and not was_rolling:

@@ -55,7 +55,7 @@ from controller.identification_protocols import (
 )
 from controller.limiter import LimiterConfig, TorqueLimiter
 from controller.parameter_sets import BUILTIN, TABLE_I, from_identification
-from controller.params import TABLE_I_IDEAL, TABLE_I_LOADED, HandlebarParams, MotorParams, PlantParams
+from controller.params import TABLE_I_IDEAL, TABLE_I_LOADED, AxisParams, PlantParams
 from hwio.can_backend import CanBike
 from hwio.emulator import BikeEmulator
 from hwio.sim import SimBike
@@ -135,9 +135,9 @@ def _parameters(fits: list[FitResult]) -> dict[str, Estimate]:
 
 def _plant(values: Mapping[str, float]) -> PlantParams:
     return PlantParams(
-        loaded=HandlebarParams(values["J_H_kgm2"], values["C_H_nms_per_rad"], values["f_H_nm"]),
+        loaded=AxisParams(values["J_H_kgm2"], values["C_H_nms_per_rad"], values["f_H_nm"]),
         ideal=TABLE_I_IDEAL,
-        motor=MotorParams(values["J_M_kgm2"], values["C_M_nms_per_rad"], values["f_M_nm"]),
+        motor=AxisParams(values["J_M_kgm2"], values["C_M_nms_per_rad"], values["f_M_nm"]),
         spring_stiffness_nm_per_rad=values["k_nm_per_rad"],
     )
 

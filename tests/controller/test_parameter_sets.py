@@ -17,7 +17,7 @@ from controller.parameter_sets import (
     from_identification,
     from_plant,
 )
-from controller.params import TABLE_I_IDEAL, HandlebarParams, default_params
+from controller.params import TABLE_I_IDEAL, AxisParams, default_params
 
 
 def test_table_i_is_built_in_with_both_springs_and_the_empty_bar() -> None:
@@ -32,7 +32,7 @@ def test_table_i_is_built_in_with_both_springs_and_the_empty_bar() -> None:
 
 
 def test_the_plant_keeps_the_target_handlebar_it_is_given() -> None:
-    target = HandlebarParams(0.2, 0.05, 0.0)
+    target = AxisParams(0.2, 0.05, 0.0)
     plant = BUILTIN[TABLE_I].plant(target)
     assert plant.ideal == target and plant.loaded == default_params().loaded
     assert BUILTIN[TABLE_I].plant(TABLE_I_IDEAL) == default_params("B")

@@ -19,7 +19,7 @@ import pytest
 
 from controller.analysis import frequency_response
 from controller.assist import DEFAULT_TARGET_DAMPING_NMS_PER_RAD, DEFAULT_TARGET_INERTIA_KGM2, AssistConfig, AssistMode
-from controller.params import TABLE_I_IDEAL, HandlebarParams, MotorParams, PlantParams
+from controller.params import TABLE_I_IDEAL, AxisParams, PlantParams
 from hwio.sim import SimBike
 from server.api.auth import FailedAttempts
 from server.parameter_store import IdentifiedParameters
@@ -96,9 +96,9 @@ def _direct_config(values: dict[str, float], running: dict[str, Any]) -> AssistC
     """The configuration GET /api/config describes, with the model built from `values` by the
     dataclasses' own constructors (not through build_config or a stored set)."""
     plant = PlantParams(
-        loaded=HandlebarParams(values["J_H_kgm2"], values["C_H_nms_per_rad"], values["f_H_nm"]),
+        loaded=AxisParams(values["J_H_kgm2"], values["C_H_nms_per_rad"], values["f_H_nm"]),
         ideal=TABLE_I_IDEAL,
-        motor=MotorParams(values["J_M_kgm2"], values["C_M_nms_per_rad"], values["f_M_nm"]),
+        motor=AxisParams(values["J_M_kgm2"], values["C_M_nms_per_rad"], values["f_M_nm"]),
         spring_stiffness_nm_per_rad=float(values["k_nm_per_rad"]),
     )
     law = ("omega_c_hz", "proportional_gain", "sample_hz", "discretization", "target_inertia_kgm2", "target_damping_nms_per_rad",
