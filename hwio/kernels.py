@@ -127,13 +127,11 @@ def toddler_torque(p, t_s):  # type: ignore[no-untyped-def]
 def standstill_period(st, p, rp, table):  # type: ignore[no-untyped-def]
     """Integrate the standstill rig over one period (`substeps` semi-implicit Euler steps).
 
-    Dry friction (Karnopp), per axis, with F the sum of every non-friction torque on it: inside
-    the velocity window the axis sticks while |F| ≤ the static level (friction balances F
-    exactly), else it accelerates against the Coulomb level in the direction of F; outside the
-    window it slides against the Coulomb level, and friction may stop the axis but never reverse
-    it (the next substep decides stick or slip). The patch twist δ follows ω_H and is held at
-    ±T_scrub/k_t (the patch slides there). The roll relaxes to the static lean through the rider's
-    balancing lag τ.
+    Dry friction (Karnopp), per axis, with F the sum of every non-friction torque on it: the
+    one-axis step `hwio.rolling.dry_friction_step`, which the rolling bike's motor takes too (stick
+    or slip, decided again every substep); the clamped handlebar stays where it is. The patch twist
+    δ follows ω_H and is held at ±T_scrub/k_t (the patch slides there). The roll relaxes to the
+    static lean through the rider's balancing lag τ.
     """
     n = int(p[P_SUBSTEPS])
     h = p[P_DT] / n
@@ -160,22 +158,9 @@ def standstill_period(st, p, rp, table):  # type: ignore[no-untyped-def]
         # dry friction on the handlebar, then the same law on the motor (see the docstring)
         if held:  # clamped to the frame: the clamp takes whatever torque the bar gets
             wh = 0.0
-        elif -window < wh < window:
-            if -fh_static <= force_h <= fh_static:
-                wh = 0.0
-            else:
-                wh = wh + h * (force_h - (fh if force_h > 0.0 else -fh)) / jh
         else:
-            new = wh + h * (force_h - (fh if wh > 0.0 else -fh)) / jh
-            wh = 0.0 if (new > 0.0) != (wh > 0.0) else new
-        if -window < wm < window:
-            if -fm_static <= force_m <= fm_static:
-                wm = 0.0
-            else:
-                wm = wm + h * (force_m - (fm if force_m > 0.0 else -fm)) / jm
-        else:
-            new = wm + h * (force_m - (fm if wm > 0.0 else -fm)) / jm
-            wm = 0.0 if (new > 0.0) != (wm > 0.0) else new
+            wh = rolling.dry_friction_step(wh, force_h, jh, fh, fh_static, h, window)
+        wm = rolling.dry_friction_step(wm, force_m, jm, fm, fm_static, h, window)
         th += h * wh
         tm += h * wm
         twist = twist + wh * h

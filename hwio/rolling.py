@@ -15,11 +15,13 @@ are kinematic and nonlinear in ψ. The standstill tyre scrub of `hwio.ground` is
 rolling wheel the knife-edge contact of the Whipple model is the ground's reaction (so v > 0:
 `hwio.sim` runs this model when its speed_m_s > 0, the standstill rig otherwise).
 
-Dry friction F_s, F_M (Karnopp, like `hwio.sim.SimBike._advance`): inside a velocity window an axis
-sticks while the friction needed to hold it stays below the static level; else it slides against
-the Coulomb level; friction may stop an axis within a substep but never reverse it. For the steer,
-which is inertially coupled to the roll through M, "holding it" means δ̈ = 0: the roll then moves
-with φ̈ = F_φ/M_φφ, and the bearing must supply M_δφ·φ̈ − F_δ.
+Dry friction F_s, F_M (Karnopp, as on the standstill rig, `hwio.kernels.standstill_period`): inside
+a velocity window an axis sticks while the friction needed to hold it stays below the static level;
+else it slides against the Coulomb level; friction may stop an axis within a substep but never
+reverse it. The motor, on its spring alone, takes the one-axis step `dry_friction_step`, which the
+standstill rig's two axes take too. For the steer, which is inertially coupled to the roll through
+M, "holding it" means δ̈ = 0: the roll then moves with φ̈ = F_φ/M_φφ, and the bearing must supply
+M_δφ·φ̈ − F_δ.
 
 **Kernel** (`controller.kernels`, compiled): `step(state, params, rider_torque_nm, motor_torque_nm,
 roll_torque_nm, speed_set_m_s, period_s, substeps)` advances `state` in place; both arrays are
@@ -55,6 +57,27 @@ STATE_SIZE = 10
 PARAM_SIZE = 30
 STICK_WINDOW_RAD_S = 1e-5
 """Karnopp's velocity window, rad/s (as `hwio.sim`)."""
+
+
+@kernel("float64(float64, float64, float64, float64, float64, float64, float64)")
+def dry_friction_step(rate: float, force: float, inertia: float, coulomb: float, static: float, h: float,
+                      window: float) -> float:
+    """One semi-implicit Euler substep h (s) of an axis's rate (rad/s) under Karnopp dry friction.
+
+    `force` is the sum of every other torque on the axis, N·m; `inertia` kg·m²; `coulomb` and
+    `static` the sliding and breakaway friction levels, N·m; `window` the velocity window, rad/s.
+    Inside the window the axis sticks while |force| ≤ the static level (friction balances it
+    exactly), else it accelerates against the Coulomb level in the direction of `force`; outside
+    it slides against the Coulomb level, and friction may stop the axis but never reverse it.
+    One function for the motor of both bikes and the standstill rig's handlebar, so the two
+    physics kernels cannot drift apart.
+    """
+    if -window < rate < window:
+        if -static <= force <= static:
+            return 0.0
+        return rate + h * (force - (coulomb if force > 0.0 else -coulomb)) / inertia
+    new = rate + h * (force - (coulomb if rate > 0.0 else -coulomb)) / inertia
+    return 0.0 if (new > 0.0) != (rate > 0.0) else new
 
 
 def pack_params(can: Canonical, drive: SteerDrive | None, wheelbase_m: float, trail_m: float, tilt_rad: float,
@@ -135,15 +158,7 @@ def step(state: NDArray[np.float64], params: NDArray[np.float64], rider_torque_n
             new = 0.0  # friction stops the bar, never reverses it
         wdelta = new
         # motor on its spring, the same Karnopp law
-        force_m = motor_torque_nm - spring - cm * wm
-        if -window < wm < window:
-            if -fm_static <= force_m <= fm_static:
-                wm = 0.0
-            else:
-                wm = wm + h * (force_m - (fm if force_m > 0.0 else -fm)) / jm
-        else:
-            new = wm + h * (force_m - (fm if wm > 0.0 else -fm)) / jm
-            wm = 0.0 if (new > 0.0) != (wm > 0.0) else new
+        wm = dry_friction_step(wm, motor_torque_nm - spring - cm * wm, jm, fm, fm_static, h, window)
         phi += h * wphi
         delta += h * wdelta
         tm += h * wm

@@ -137,6 +137,22 @@ def test_the_toddler_kernel_is_hwio_toddlers_grab(grab: ToddlerGrab) -> None:
         assert value == (reference(float(t)) if reference is not None else 0.0)
 
 
+def test_the_dry_friction_step_sticks_breaks_away_slides_and_never_reverses() -> None:
+    """The one Karnopp step of both bikes: J = 0.003 kg·m², f = 0.1 N·m sliding, 0.15 N·m breakaway, h = 0.1 ms."""
+    j, f, f_static, h, window = 0.003, 0.1, 0.15, 1e-4, rolling.STICK_WINDOW_RAD_S
+
+    def step(rate: float, force: float) -> float:
+        return float(both(rolling.dry_friction_step, rate, force, j, f, f_static, h, window))
+
+    assert step(0.0, 0.15) == 0.0 and step(5e-6, -0.12) == 0.0  # at rest, below breakaway: it sticks
+    assert step(0.0, 0.25) == h * (0.25 - f) / j and step(0.0, -0.25) == h * (-0.25 + f) / j  # breaks away against f
+    assert step(0.5, 0.0) == 0.5 + h * (0.0 - f) / j  # sliding: friction against the motion, not the torque
+    assert step(-0.5, 1.0) == -0.5 + h * (1.0 + f) / j
+    assert step(0.5, -100.0) == 0.0 and step(-0.5, 100.0) == 0.0  # a step that would reverse the axis stops it
+    with pytest.raises(ZeroDivisionError):  # Python's error model in both forms
+        rolling.dry_friction_step(0.0, 1.0, 0.0, f, f_static, h, window)
+
+
 def _step_both(bike: SimBike, ticks: int, command: float) -> None:
     """Advance the bike with compiled and pure-Python kernels side by side, asserting equal arrays."""
     for k in range(ticks):
