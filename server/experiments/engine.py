@@ -11,15 +11,14 @@ Refusals, in the caller's thread, before anything changes: Invalid for a bad con
 Unstable if a condition's controller configuration is unstable (the PATCH /api/config guard)
 unless `force`; Conflict for a live run while another live run is going or the loop is in the
 safe state. Each run has a thread of its own that waits for its runner; its directory is
-data_dir/<run_id>/ (server.experiments.runs), found again after a restart.
+data_dir/<run_id>/ (server.experiments.runs), found again after a restart
+(server.experiments.registry).
 """
 
 from __future__ import annotations
 
 import json
-import secrets
 import threading
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -30,8 +29,9 @@ from server.experiments.live import LiveRunner
 from server.experiments.offline import OfflineCondition, resolve
 from server.experiments.pool import SimPool
 from server.experiments.pooled import PooledRunner
+from server.experiments.registry import RunRegistry, write_status
 from server.experiments.runs import (
-    FINAL, RUN_ID_RE, STATUS_FILE, ExperimentRun, LiveLoopLease, brief, files, iso, software, spec_from_dict, table_row,
+    STATUS_FILE, ExperimentRun, LiveLoopLease, brief, files, iso, software, spec_from_dict, table_row,
 )
 from server.loop.changes import build_config
 from server.loop.client import LoopClient
@@ -68,7 +68,7 @@ class ExperimentManager:
         self.data_dir = Path(data_dir)
         self.live = LiveRunner(loop, pump, recorder_options=recorder_options, can_channel=can_channel)
         self.batch = PooledRunner(pool) if pool is not None else None
-        self._runs: dict[str, ExperimentRun] = {}
+        self.runs: RunRegistry[ExperimentRun] = RunRegistry(self.data_dir, "", STATUS_FILE, restore=self._restore)
         self._lock = threading.Lock()
         self.lease = lease or LiveLoopLease()
 
@@ -116,14 +116,14 @@ class ExperimentManager:
             else:
                 if self.loop.safety_snapshot()["safe_state"]:
                     raise Conflict({"message": "the loop is in the safe state; POST /api/reset first"})
-            run_id = f"{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
+            run_id = self.runs.new_id()
             run = ExperimentRun(run_id=run_id, run_dir=self.data_dir / run_id, specs=list(specs), kind=kind,
                                 realtime=realtime, force=force, request=dict(request or {}), seed=seed,
                                 engine="batch" if batch else "live")
             run.resolved = [c.as_dict() for c in conditions] if batch else None
             if not batch:
                 self.lease.claim("experiment", run)
-            self._runs[run_id] = run
+            self.runs.add(run_id, run)
             metadata = self._metadata(run)
             target: Callable[[], None]
             if batch:
@@ -139,34 +139,15 @@ class ExperimentManager:
 
     def get(self, run_id: str) -> dict[str, Any] | None:
         """Status body of a run in memory or on disk (None if unknown)."""
-        run = self._runs.get(run_id)
-        if run is not None:
-            return run.status_dict()
-        return self._from_disk(run_id)
+        return self.runs.get(run_id)
 
     def list(self) -> list[dict[str, Any]]:
         """Every run: this server's and those found in data_dir, newest first (no summaries' detail)."""
-        seen: dict[str, dict[str, Any]] = {}
-        if self.data_dir.is_dir():
-            for path in self.data_dir.iterdir():
-                if RUN_ID_RE.match(path.name) and (path / STATUS_FILE).is_file():
-                    body = self._from_disk(path.name)
-                    if body is not None:
-                        seen[path.name] = body
-        for run_id, run in list(self._runs.items()):
-            seen[run_id] = run.status_dict()
-        items = [brief(b) for b in seen.values()]
-        return sorted(items, key=lambda b: b["id"], reverse=True)
+        return self.runs.list(brief)
 
     def cancel(self, run_id: str) -> dict[str, Any] | None:
         """Ask a running experiment to stop (a live one restores the configuration; what was recorded is kept)."""
-        run = self._runs.get(run_id)
-        if run is None:
-            return self._from_disk(run_id)
-        run.cancel.set()
-        if run.thread is not None:
-            run.thread.join(CANCEL_WAIT_S)
-        return run.status_dict()
+        return self.runs.cancel(run_id, CANCEL_WAIT_S)
 
     def status_of(self, run_id: str) -> str | None:
         """The run's status (None if unknown): the downloads wait for a final one."""
@@ -175,47 +156,30 @@ class ExperimentManager:
 
     def run_dir(self, run_id: str) -> Path | None:
         """The run's directory if the id is well-formed and known (memory or disk)."""
-        if not RUN_ID_RE.match(run_id):
-            return None
-        path = self.data_dir / run_id
-        return path if (run_id in self._runs or (path / STATUS_FILE).is_file()) else None
+        return self.runs.run_dir(run_id)
 
     def wait(self, run_id: str, timeout_s: float = 60.0) -> dict[str, Any] | None:
         """Block until the run has ended (for in-process use: the report command, tests)."""
-        run = self._runs.get(run_id)
+        run = self.runs.running(run_id)
         if run is not None and run.thread is not None:
             run.thread.join(timeout_s)
         return self.get(run_id)
 
     def close(self) -> None:
         """Cancel every run still going (a live one restores the configuration) before the loop stops."""
-        for run in list(self._runs.values()):
-            if run.status not in FINAL:
-                run.cancel.set()
-        for run in list(self._runs.values()):
-            if run.thread is not None:
-                run.thread.join(CANCEL_WAIT_S)
+        self.runs.close(CANCEL_WAIT_S)
 
     # --- runs on disk ------------------------------------------------------------------
 
-    def _from_disk(self, run_id: str) -> dict[str, Any] | None:
-        if not RUN_ID_RE.match(run_id):
-            return None
-        path = self.data_dir / run_id / STATUS_FILE
-        try:
-            body = json.loads(path.read_text())
-        except (OSError, ValueError):
-            return None
-        if body.get("status") not in FINAL and run_id not in self._runs:
-            body["status"] = "interrupted"  # the server that ran it died mid-run
+    def _restore(self, run_dir: Path, body: dict[str, Any], interrupted: bool) -> None:
+        """A body read from disk: the files that exist; an interrupted run's cause and recovered summary."""
+        if interrupted:
             body["error"] = body.get("error") or "the server stopped during the run; data up to the last flush is on disk"
-            body["summary"] = self._recover(run_id, body)
-        body["files"] = files(self.data_dir / run_id, body.get("status"))
-        return body
+            body["summary"] = self._recover(run_dir, body)
+        body["files"] = files(run_dir, body.get("status"))
 
-    def _recover(self, run_id: str, body: dict[str, Any]) -> dict[str, Any] | None:
+    def _recover(self, run_dir: Path, body: dict[str, Any]) -> dict[str, Any] | None:
         """Summary of an interrupted run from what its MCAP kept (cached in experiment.json)."""
-        run_dir = self.data_dir / run_id
         if body.get("summary"):
             return dict(body["summary"])
         try:
@@ -240,7 +204,7 @@ class ExperimentManager:
         try:  # cache: an interrupted file does not change any more
             on_disk = json.loads((run_dir / STATUS_FILE).read_text())
             on_disk["summary"] = recovered
-            (run_dir / STATUS_FILE).write_text(json.dumps(on_disk, indent=1, allow_nan=False, default=str))
+            write_status(run_dir, STATUS_FILE, on_disk)
         except (OSError, ValueError):
             pass
         return recovered

@@ -28,12 +28,10 @@ running one).
 from __future__ import annotations
 
 import json
-import secrets
 import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
@@ -48,7 +46,8 @@ from controller.telemetry import FIELDS
 from server.errors import Conflict, Invalid
 from server.experiments.live import RowBuffer, restore_changes, sim_base
 from server.experiments.pool import SimPool
-from server.experiments.runs import FINAL, LiveLoopLease, iso, software
+from server.experiments.registry import FINAL, RunRegistry, write_status
+from server.experiments.runs import LiveLoopLease, iso, software
 from server.identification_plots import frequency_response_png, twist_plot_png
 from server.loop.client import LoopClient
 from server.loop.pump import TelemetryPump
@@ -57,12 +56,15 @@ from server.recording.run_file import RunPart, write_run
 
 KINDS = (*SEQUENCE, "all")
 ID_PREFIX = "ident-"
+STATUS_FILE = "identification.json"
 SETTLE_S = 0.2
 """At rest, torque off, before a protocol starts, s (the filters and the bar settle)."""
 LIVE_BUFFER_S = 300.0
 """Ticks a live run keeps in memory, s of them (the sequence "all" takes ≈ 90 s)."""
 STALL_S = 10.0
 """A live test whose recorded time does not advance for this long fails, s."""
+CANCEL_WAIT_S = 30.0
+"""How long `cancel` waits for a run to wind down (a live one restores the configuration), s."""
 _T, _THETA_H, _THETA_M, _APPLIED = (FIELDS.index(n) for n in ("t_s", "theta_h_rad", "theta_m_rad", "assist_torque_nm"))
 
 
@@ -158,10 +160,8 @@ class IdentificationRun:
         }
 
     def write(self) -> None:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.run_dir / "identification.json.tmp"
-        tmp.write_text(json.dumps(self.status_dict(), indent=1, allow_nan=False, default=str))
-        tmp.replace(self.run_dir / "identification.json")
+        """identification.json, atomically."""
+        write_status(self.run_dir, STATUS_FILE, self.status_dict())
 
 
 FILES = {"twist.png": "twist.png", "frequency-response.png": "frequency-response.png", "data.mcap": "run.mcap", "data.csv": "ticks.csv"}
@@ -213,8 +213,7 @@ class IdentificationManager:
         self.loop = loop
         self.pump = pump
         self.pool = pool
-        self.root = Path(data_dir) / "identification"
-        self._runs: dict[str, IdentificationRun] = {}
+        self.runs: RunRegistry[IdentificationRun] = RunRegistry(Path(data_dir) / "identification", ID_PREFIX, STATUS_FILE)
         self._lock = threading.Lock()
         self.lease = lease or LiveLoopLease()
 
@@ -238,8 +237,8 @@ class IdentificationManager:
                     base_sim = apply_knobs(sim, {"sensors": {"seed": seed}, **({"mass_kg": mass_kg} if mass_kg is not None else {})})
                 except ValueError as exc:
                     raise Invalid(str(exc)) from None
-            run_id = f"{ID_PREFIX}{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
-            run = IdentificationRun(run_id, self.root / run_id, kind, "batch" if batch else "live",
+            run_id = self.runs.new_id()
+            run = IdentificationRun(run_id, self.runs.root / run_id, kind, "batch" if batch else "live",
                                     base_sim.mass_kg if base_sim is not None else mass_kg, seed)
             if base_sim is not None:
                 from hwio.sim import SimBike
@@ -247,7 +246,7 @@ class IdentificationManager:
                 run.truth = SimBike(base_sim).true_parameters()
             if not batch:
                 self.lease.claim("identification", run)
-            self._runs[run_id] = run
+            self.runs.add(run_id, run)
             config, limits = self.loop.current_configs()
             off = replace(config, mode=AssistMode.OFF)
             target: Callable[[], None] = (lambda: self._run_batch(run, base_sim, off, limits)) if batch else \
@@ -258,48 +257,21 @@ class IdentificationManager:
             return run
 
     def get(self, run_id: str) -> dict[str, Any] | None:
-        run = self._runs.get(run_id)
-        if run is not None:
-            return run.status_dict()
-        if not run_id.startswith(ID_PREFIX) or "/" in run_id or ".." in run_id:
-            return None
-        try:
-            body: dict[str, Any] = json.loads((self.root / run_id / "identification.json").read_text())
-        except (OSError, ValueError):
-            return None
-        if body.get("status") not in FINAL:
-            body["status"] = "interrupted"
-        return body
+        return self.runs.get(run_id)
 
     def list(self) -> list[dict[str, Any]]:
-        seen: dict[str, dict[str, Any]] = {}
-        if self.root.is_dir():
-            for path in self.root.iterdir():
-                if (body := self.get(path.name)) is not None:
-                    seen[path.name] = body
-        for run_id in list(self._runs):
-            seen[run_id] = self._runs[run_id].status_dict()
+        """Every run (this server's and those on disk), newest first, without results."""
         keep = ("id", "status", "progress", "kind", "engine", "mass_kg", "started", "ended", "error")
-        return sorted(({k: b.get(k) for k in keep} for b in seen.values()), key=lambda b: str(b["id"]), reverse=True)
+        return self.runs.list(lambda body: {k: body.get(k) for k in keep})
 
     def run_dir(self, run_id: str) -> Path | None:
-        return self.root / run_id if self.get(run_id) is not None else None
+        return self.runs.run_dir(run_id)
 
     def cancel(self, run_id: str) -> dict[str, Any] | None:
-        run = self._runs.get(run_id)
-        if run is None:
-            return self.get(run_id)
-        run.cancel.set()
-        if run.thread is not None:
-            run.thread.join(30.0)
-        return run.status_dict()
+        return self.runs.cancel(run_id, CANCEL_WAIT_S)
 
     def close(self) -> None:
-        for run in list(self._runs.values()):
-            run.cancel.set()
-        for run in list(self._runs.values()):
-            if run.thread is not None:
-                run.thread.join(30.0)
+        self.runs.close(CANCEL_WAIT_S)
 
     def lookup(self, run_id: str) -> IdentifiedParameters | None:
         """A finished run's parameters for a parameter set (POST /api/parameter-sets from_identification)."""

@@ -7,14 +7,13 @@ start and at the end), run.mcap and ticks.csv (the recording), comparison.png an
 response, frequency_response.json.
 
 Statuses: queued → running → analysing → done | failed | cancelled; "interrupted" for a run found
-on disk still running (the server that ran it stopped). A run whose recording or analysis failed
-is "failed", never "done": a script that checks `status` can trust it.
+on disk still running (the server that ran it stopped; `server.experiments.registry`, which also
+checks the ids). A run whose recording or analysis failed is "failed", never "done": a script that
+checks `status` can trust it.
 """
 
 from __future__ import annotations
 
-import json
-import re
 import subprocess
 import threading
 import time
@@ -25,15 +24,12 @@ from typing import Any
 
 from controller.conditions import ChirpExcitation, ConditionSpec
 from server.errors import Conflict
+from server.experiments.registry import FINAL, write_status
 from server.recording.recorder import Recorder
 
-RUN_ID_RE = re.compile(r"^[0-9]{8}-[0-9]{6}-[0-9a-f]{6}$")
-"""Run ids look like 20261212-110512-a1b2c3 (UTC start time + random); anything else is a 404."""
 STATUS_FILE = "experiment.json"
 FRF_FILE = "frequency_response.json"
 PNG_FILE = "comparison.png"
-FINAL = ("done", "failed", "cancelled", "interrupted")
-"""Statuses after which a run changes no more (its files are complete)."""
 
 
 class LiveLoopLease:
@@ -115,13 +111,10 @@ class ExperimentRun:
         }
 
     def write_status(self) -> None:
-        """experiment.json, atomically (a reader never sees half a file)."""
+        """experiment.json, atomically (without `files`: a reader works them out from what exists)."""
         body = self.status_dict()
         body.pop("files", None)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.run_dir / (STATUS_FILE + ".tmp")
-        tmp.write_text(json.dumps(body, indent=1, allow_nan=False, default=str))
-        tmp.replace(self.run_dir / STATUS_FILE)
+        write_status(self.run_dir, STATUS_FILE, body)
 
 
 def iso(t: float) -> str:

@@ -24,14 +24,11 @@ from __future__ import annotations
 import csv
 import io
 import itertools
-import json
 import math
-import secrets
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field, replace
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -40,13 +37,15 @@ from hwio.sim import KNOB_NAMES
 from server.errors import Invalid
 from server.experiments.offline import OfflineCondition, point_metrics, resolve, run_condition
 from server.experiments.pool import SimPool
-from server.experiments.runs import FINAL, iso, software
+from server.experiments.registry import FINAL, RunRegistry, write_status
+from server.experiments.runs import iso, software
 from server.loop.changes import CONFIG_FIELDS, build_config
 from server.loop.verdict import guard
 from server.loop.client import LoopClient
 from server.recording.run_file import RunPart, write_run
 
 SWEEP_ID_PREFIX = "sweep-"
+STATUS_FILE = "sweep.json"
 MAX_POINTS = 2000
 """Largest grid (points) a sweep may have."""
 CONDITION_KNOBS = ("mass_kg", "duration_s", "rider_profile", "spring", "seed")
@@ -60,6 +59,8 @@ margin ρ over the envelope (controller.robustness: > 0 stable, the larger the s
 point whether it ran or not; the others come from the point's run."""
 POLL_S = 0.05
 """How often a sweep's thread looks at its cancel flag while it waits for the workers, s."""
+CANCEL_WAIT_S = 30.0
+"""How long `cancel` waits for a sweep's running points to finish, s."""
 
 
 def knob_kind(name: str) -> str:
@@ -182,10 +183,8 @@ class Sweep:
         }
 
     def write(self) -> None:
-        self.sweep_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.sweep_dir / "sweep.json.tmp"
-        tmp.write_text(json.dumps(self.status_dict(), indent=1, allow_nan=False, default=str))
-        tmp.replace(self.sweep_dir / "sweep.json")
+        """sweep.json, atomically; table.csv once the sweep has ended."""
+        write_status(self.sweep_dir, STATUS_FILE, self.status_dict())
         if self.status in FINAL:
             (self.sweep_dir / "table.csv").write_text(table_csv(self.status_dict()))
 
@@ -214,9 +213,7 @@ class SweepManager:
     def __init__(self, loop: LoopClient, pool: SimPool, data_dir: Path) -> None:
         self.loop = loop
         self.pool = pool
-        self.root = Path(data_dir) / "sweeps"
-        self._sweeps: dict[str, Sweep] = {}
-        self._lock = threading.Lock()
+        self.runs: RunRegistry[Sweep] = RunRegistry(Path(data_dir) / "sweeps", SWEEP_ID_PREFIX, STATUS_FILE)
 
     def start(self, base: ConditionSpec, grid: Mapping[str, Sequence[Any]], *, seed: int = 0, record: bool = False,
               force: bool = False) -> Sweep:
@@ -224,61 +221,29 @@ class SweepManager:
         points = expand(grid)
         config, limits = self.loop.current_configs()
         conditions = [point_condition(base, config, limits, p, seed) for p in points]
-        sweep_id = f"{SWEEP_ID_PREFIX}{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
-        sweep = Sweep(sweep_id, self.root / sweep_id, base, {k: list(v) for k, v in grid.items()}, points, seed, record, force)
+        sweep_id = self.runs.new_id()
+        sweep = Sweep(sweep_id, self.runs.root / sweep_id, base, {k: list(v) for k, v in grid.items()}, points, seed, record,
+                      force)
         sweep.rows = [None] * len(points)
-        with self._lock:
-            self._sweeps[sweep_id] = sweep
+        self.runs.add(sweep_id, sweep)
         sweep.status = "running"
         sweep.thread = threading.Thread(target=self._run, args=(sweep, conditions), name=sweep_id, daemon=True)
         sweep.thread.start()
         return sweep
 
     def get(self, sweep_id: str) -> dict[str, Any] | None:
-        sweep = self._sweeps.get(sweep_id)
-        if sweep is not None:
-            return sweep.status_dict()
-        return self._from_disk(sweep_id)
+        return self.runs.get(sweep_id)
 
     def list(self) -> list[dict[str, Any]]:
         """Every sweep (this server's and those on disk), newest first, without their rows."""
-        seen: dict[str, dict[str, Any]] = {}
-        if self.root.is_dir():
-            for path in self.root.iterdir():
-                body = self._from_disk(path.name)
-                if body is not None:
-                    seen[path.name] = body
-        for sweep_id, sweep in list(self._sweeps.items()):
-            seen[sweep_id] = sweep.status_dict()
-        return sorted(({k: v for k, v in b.items() if k != "rows"} for b in seen.values()), key=lambda b: b["id"], reverse=True)
+        return self.runs.list(lambda body: {k: v for k, v in body.items() if k != "rows"})
 
     def cancel(self, sweep_id: str) -> dict[str, Any] | None:
         """Stop a sweep: points not started are dropped, running ones finish; the rows so far are kept."""
-        sweep = self._sweeps.get(sweep_id)
-        if sweep is None:
-            return self._from_disk(sweep_id)
-        sweep.cancel.set()
-        if sweep.thread is not None:
-            sweep.thread.join(30.0)
-        return sweep.status_dict()
+        return self.runs.cancel(sweep_id, CANCEL_WAIT_S)
 
     def close(self) -> None:
-        for sweep in list(self._sweeps.values()):
-            sweep.cancel.set()
-        for sweep in list(self._sweeps.values()):
-            if sweep.thread is not None:
-                sweep.thread.join(30.0)
-
-    def _from_disk(self, sweep_id: str) -> dict[str, Any] | None:
-        if not sweep_id.startswith(SWEEP_ID_PREFIX) or "/" in sweep_id or ".." in sweep_id:
-            return None
-        try:
-            body: dict[str, Any] = json.loads((self.root / sweep_id / "sweep.json").read_text())
-        except (OSError, ValueError):
-            return None
-        if body.get("status") not in FINAL and sweep_id not in self._sweeps:
-            body["status"] = "interrupted"
-        return body
+        self.runs.close(CANCEL_WAIT_S)
 
     def _run(self, sweep: Sweep, conditions: list[OfflineCondition]) -> None:
         """The sweep's thread: the guard once per distinct configuration (in the workers), each point's
