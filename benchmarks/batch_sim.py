@@ -70,7 +70,8 @@ from controller.loop import LoopCore, TickInputs  # noqa: E402
 from controller.telemetry import FIELDS  # noqa: E402
 from hwio.sim import SimBike, SimConfig, apply_knobs  # noqa: E402
 from server.loop.changes import build_config  # noqa: E402
-from server.loop.client import LoopClient, LoopOptions  # noqa: E402
+from server.loop.client import LoopClient  # noqa: E402
+from server.loop.process import LoopOptions  # noqa: E402
 from hwio.batch import RunSpec, Segment, run as batch_run  # noqa: E402
 
 NAME = "batch_sim"

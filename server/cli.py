@@ -22,7 +22,7 @@ def _add_serve(sub: Any) -> None:
     p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, virtual, pcan")
     p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0")
     p.add_argument("--can-bitrate", type=int, default=None, help="CAN bitrate, bit/s")
-    p.add_argument("--backend-option", action="append", default=[], metavar="KEY=VALUE", dest="backend_option",
+    p.add_argument("--backend-option", action="append", default=[], metavar="KEY=VALUE", dest="backend_option_items",
                    help="extra backend option, repeatable; values parse as JSON when they can "
                         "(e.g. --backend-option host=127.0.0.1 --backend-option port=29536 for socketcand)")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; off loopback a token is mandatory)")
@@ -66,48 +66,36 @@ def parse_backend_options(items: list[str]) -> dict[str, Any]:
     return options
 
 
-def serve(args: argparse.Namespace) -> int:
-    """Build the settings from the environment and the options, and run uvicorn."""
-    import uvicorn
+SERVE_OPTIONS_NOT_SETTINGS = frozenset({"no_rt", "backend_option_items", "log_level"})
+"""`serve` options that are not a field of `Settings` under their own name (each read in `serve_settings`
+or `serve`); every other option's dest is the field's name."""
 
-    from server.api.app import create_app
+
+def serve_settings(args: argparse.Namespace) -> Any:
+    """The `Settings` a `serve` with these options runs with: the environment's, overridden by each
+    option given."""
     from server.api.settings import Settings
 
-    overrides = {
-        key: value
-        for key, value in {
-            "backend": args.backend,
-            "can_interface": args.can_interface,
-            "can_channel": args.can_channel,
-            "can_bitrate": args.can_bitrate,
-            "host": args.host,
-            "port": args.port,
-            "viser_port": args.viser_port,
-            "estop_port": args.estop_port,
-            "token": args.token,
-            "data_dir": args.data_dir,
-            "sample_hz": args.sample_hz,
-            "free_run": args.free_run,
-            "heartbeat_timeout_s": args.heartbeat_timeout_s,
-            "rt_priority": args.rt_priority,
-            "loop_cpu": args.loop_cpu,
-            "lock_memory": args.lock_memory,
-            "loop_gc": args.loop_gc,
-            "loop_spin_us": args.loop_spin_us,
-            "gc_freeze": args.gc_freeze,
-        }.items()
-        if value is not None
-    }
+    # the options' dests are the settings' field names: one name per setting, no copy by hand
+    overrides = {name: value for name, value in vars(args).items() if name in Settings.model_fields and value is not None}
     if args.no_rt:
         overrides["rt_priority"] = None
     if overrides.get("viser_port") == 0:
         overrides["viser_port"] = None
     if overrides.get("estop_port") == -1:
         overrides["estop_port"] = None
-    if args.backend_option:
-        overrides["backend_options"] = parse_backend_options(args.backend_option)
-    settings = Settings(**overrides)
-    app = create_app(settings)
+    if args.backend_option_items:
+        overrides["backend_options"] = parse_backend_options(args.backend_option_items)
+    return Settings(**overrides)
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Build the settings from the environment and the options, and run uvicorn."""
+    import uvicorn
+
+    from server.api.app import create_app
+
+    app = create_app(serve_settings(args))
     settings = app.state.settings
     print(f"powersteer: {settings.backend} backend, REST on http://{settings.host}:{settings.port} (docs at /docs)"
           + (f", e-stop port {settings.estop_port}" if settings.estop_port else ""), file=sys.stderr, flush=True)

@@ -40,7 +40,8 @@ from server.experiments.identification import IdentificationManager
 from server.experiments.pool import SimPool
 from server.experiments.runs import LiveLoopLease
 from server.experiments.sweeps import SweepManager
-from server.loop.client import LoopClient, LoopOptions
+from server.loop.client import LoopClient
+from server.loop.process import LoopOptions
 from server.loop.pump import TelemetryPump
 from server.loop.shm import ShmLayout
 from server.loop.stability_guard import StabilityGuard

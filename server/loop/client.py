@@ -52,14 +52,12 @@ from contextlib import contextmanager
 from concurrent.futures import Future
 from multiprocessing.connection import Connection
 from multiprocessing.reduction import ForkingPickler
-from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 from controller.assist import AssistConfig, AssistController
 from controller.identification_protocols import Limits
 from controller.injection import TorqueSource
 from controller.limiter import LimiterConfig
-from controller.loop import SensorGapPolicy, SupervisionPolicy
 from controller.telemetry import TelemetryRing, state_body
 from server.errors import Busy, Invalid, LoopUnavailable, NotAvailable
 from server.loop import estop_wire
@@ -67,9 +65,9 @@ from server.loop import messages as m
 from server.loop import shm as shm_words
 from server.loop.changes import build_config, config_dict
 from server.loop.stability_guard import StabilityGuard
-from server.loop.process import LoopSpec
+from server.loop.process import LoopOptions, LoopSpec
 from server.loop.scheduling import set_realtime
-from server.loop.shm import LoopShm, ShmLayout
+from server.loop.shm import LoopShm
 from server.plain import plain
 from server.worker_exit import exit_how
 
@@ -151,27 +149,6 @@ def _has_room(conn: Connection) -> bool:
     """The command channel takes a message now without blocking: writable (for a Unix socket, at
     most a quarter of its send buffer in use: room for any command, the largest being a few kB)."""
     return bool(select.select([], [conn.fileno()], [], 0)[1])
-
-
-@dataclass(frozen=True)
-class LoopOptions:
-    """How to run the loop process (from the settings; see server/api/settings.py)."""
-
-    backend: str
-    backend_options: dict[str, Any]
-    sample_hz: float = 1000.0
-    free_run: bool = False
-    watchdog_s: float | None = 0.1
-    heartbeat_timeout_s: float | None = None
-    supervision: SupervisionPolicy = SupervisionPolicy()
-    gap_policy: SensorGapPolicy = SensorGapPolicy()
-    start_in_safe_state: bool = False
-    rt_priority: int | None = None
-    cpu: int | None = None
-    lock_memory: bool = True
-    gc_mode: str = "freeze"
-    spin_s: float = 200e-6
-    layout: ShmLayout = ShmLayout()
 
 
 class EventLog:
@@ -299,16 +276,10 @@ class LoopClient:
 
     def _spawn(self, start_latched: str | None) -> None:
         self._instance += 1
-        o = self.options
         wire_loop, wire_port = estop_wire.pair() if self._estop_port is not None else (None, None)
         spec = LoopSpec(
-            backend=o.backend, backend_options=dict(o.backend_options),
-            config=self._preparer.prepare(self._target_config), limits=self._target_limits,
-            sample_hz=o.sample_hz, shm_name=self._shm.name, shm_layout=o.layout, parent_pid=os.getpid(),
-            instance=self._instance, free_run=o.free_run, watchdog_s=o.watchdog_s,
-            heartbeat_timeout_s=o.heartbeat_timeout_s, supervision=o.supervision,
-            gap_policy=o.gap_policy, start_latched=start_latched, rt_priority=o.rt_priority, cpu=o.cpu,
-            lock_memory=o.lock_memory, gc_mode=o.gc_mode, spin_s=o.spin_s,
+            options=self.options, config=self._preparer.prepare(self._target_config), limits=self._target_limits,
+            shm_name=self._shm.name, parent_pid=os.getpid(), instance=self._instance, start_latched=start_latched,
             estop_fd=wire_loop.fileno() if wire_loop is not None else None,
         )
         ours, theirs = socket.socketpair()

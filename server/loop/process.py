@@ -38,7 +38,7 @@ import select
 import signal
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -70,18 +70,18 @@ STOP_GRACE_S = 0.05
 
 
 @dataclass(frozen=True)
-class LoopSpec:
-    """Everything the loop process needs (picklable).
+class LoopOptions:
+    """How to run the loop process: what the server's settings say of it (server/api/lifespan.py
+    `loop_options` turns the one `Settings` into these; the loop process reads them in its spec).
 
     Attributes:
         backend: registry name or "module:Class"; backend_options: its constructor options.
-        config: the initial configuration, discretised by the server; limits: the limiter's.
         sample_hz: loop rate, Hz. free_run: start free-running (sim only).
         watchdog_s: tick-gap watchdog for real hardware, s (None = off).
         heartbeat_timeout_s: client heartbeat lapse, s (None = not required).
         supervision: the graded response to a silent server.
         gap_policy: graded response to sensor gaps.
-        start_latched: start in the safe state with cause "startup" and this detail (None = don't).
+        start_in_safe_state: start latched (the client names why in `LoopSpec.start_latched`).
         rt_priority: SCHED_FIFO priority 1…99, None = normal scheduling.
         cpu: the CPU to pin the loop to (None = any).
         lock_memory: mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): every page the loop has
@@ -89,33 +89,48 @@ class LoopSpec:
         gc_mode: "freeze" (collector kept for the young generations, the start-up heap frozen),
             "off" (disabled after start-up), "on" (Python's default).
         spin_s: busy-wait before each clock deadline, s.
-        shm_name, shm_layout: the shared memory to attach.
-        instance: 1 for the first loop process of a server, +1 per restart.
-        parent_pid: the server's pid.
-        estop_fd: the loop's end of the e-stop wire (server/loop/estop_wire.py), inherited at
-            this descriptor number; None = no e-stop port.
+        layout: the shared memory's layout (ring sizes).
     """
 
     backend: str
     backend_options: dict[str, Any]
-    config: PreparedConfig
-    limits: LimiterConfig
-    sample_hz: float
-    shm_name: str
-    shm_layout: ShmLayout
-    parent_pid: int
-    instance: int = 1
+    sample_hz: float = 1000.0
     free_run: bool = False
     watchdog_s: float | None = 0.1
     heartbeat_timeout_s: float | None = None
-    supervision: SupervisionPolicy = field(default_factory=SupervisionPolicy)
-    gap_policy: SensorGapPolicy = field(default_factory=SensorGapPolicy)
-    start_latched: str | None = None
+    supervision: SupervisionPolicy = SupervisionPolicy()
+    gap_policy: SensorGapPolicy = SensorGapPolicy()
+    start_in_safe_state: bool = False
     rt_priority: int | None = None
     cpu: int | None = None
     lock_memory: bool = True
     gc_mode: str = "freeze"
     spin_s: float = 200e-6
+    layout: ShmLayout = ShmLayout()
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """Everything one loop process needs (picklable): the options, and what this start adds.
+
+    Attributes:
+        options: how to run it (the server's settings).
+        config: the initial configuration, discretised by the server; limits: the limiter's.
+        shm_name: the shared memory to attach (laid out as `options.layout`).
+        parent_pid: the server's pid.
+        instance: 1 for the first loop process of a server, +1 per restart.
+        start_latched: start in the safe state with cause "startup" and this detail (None = don't).
+        estop_fd: the loop's end of the e-stop wire (server/loop/estop_wire.py), inherited at
+            this descriptor number; None = no e-stop port.
+    """
+
+    options: LoopOptions
+    config: PreparedConfig
+    limits: LimiterConfig
+    shm_name: str
+    parent_pid: int
+    instance: int = 1
+    start_latched: str | None = None
     estop_fd: int | None = None
 
 
@@ -134,11 +149,12 @@ def run(spec: LoopSpec, conn: Connection) -> None:
     """The process body (see the module docstring)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the terminal is the server's to handle
     signal.signal(signal.SIGTERM, lambda *_: _stop_requested.append("SIGTERM"))
-    scheduling = configure_scheduling(spec.rt_priority, spec.cpu, spec.lock_memory)
-    shm = LoopShm.attach(spec.shm_name, spec.shm_layout, 1.0 / spec.sample_hz)
-    options = dict(spec.backend_options)
+    o = spec.options
+    scheduling = configure_scheduling(o.rt_priority, o.cpu, o.lock_memory)
+    shm = LoopShm.attach(spec.shm_name, o.layout, 1.0 / o.sample_hz)
+    options = dict(o.backend_options)
     try:
-        cls = backend_class(spec.backend)
+        cls = backend_class(o.backend)
         if cls.capabilities.frame_tap:
             options["frame_tap"] = frame_tap(shm)
         backend = cls(**options)
@@ -150,21 +166,21 @@ def run(spec: LoopSpec, conn: Connection) -> None:
     core = LoopCore(
         spec.config, spec.limits,
         # sim time does not run while the loop stalls, so the tick-gap watchdog guards real hardware only
-        watchdog_s=spec.watchdog_s if backend.capabilities.real_hardware else None,
-        heartbeat_timeout_s=spec.heartbeat_timeout_s,
-        supervision=spec.supervision,
-        gap_policy=spec.gap_policy,
+        watchdog_s=o.watchdog_s if backend.capabilities.real_hardware else None,
+        heartbeat_timeout_s=o.heartbeat_timeout_s,
+        supervision=o.supervision,
+        gap_policy=o.gap_policy,
         on_event=shm.events.append,
     )
     if spec.start_latched is not None:
         core.enter_safe_state(SafeCause.STARTUP, spec.start_latched, time.time(), None)
-    engine = LoopEngine(backend, core, shm, spec.sample_hz, free_run=spec.free_run, scheduling=scheduling, gc_pauses=gc_pauses)
+    engine = LoopEngine(backend, core, shm, o.sample_hz, free_run=o.free_run, scheduling=scheduling, gc_pauses=gc_pauses)
     shm.live[shm_words.W_INSTANCE] = spec.instance
     for refusal in scheduling["refused"]:
         engine.record("scheduling_refused", "os", refusal)
-    if spec.gc_mode in ("freeze", "off"):
+    if o.gc_mode in ("freeze", "off"):
         gc_pauses.freeze(collect_first=True)  # the start-up heap leaves the collector's generations
-        if spec.gc_mode == "off":
+        if o.gc_mode == "off":
             gc.disable()
     conn.send(m.Ready(pid=os.getpid(), instance=spec.instance, sim_config=engine.sim_config(), scheduling=scheduling))
     orphaned = False
@@ -304,7 +320,7 @@ class _Supervision:
 def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
     """The ticks until stopped; True when the loop stopped because the server is gone."""
     core, backend, timing = engine.core, engine.backend, engine.shm.timing
-    period = 1.0 / spec.sample_hz
+    period = 1.0 / spec.options.sample_hz
     perf = time.perf_counter
     frames = backend.capabilities.paced_by_sensor_cycle
     sup = _Supervision(spec, conn, engine)
@@ -312,7 +328,7 @@ def _tick_loop(spec: LoopSpec, conn: Connection, engine: LoopEngine) -> bool:
     def make_pacer() -> Any:
         if frames:
             return FramePacer()
-        return FreeRun() if engine.free_run else ClockPacer(period, spec.spin_s, engine.catch_up_periods)
+        return FreeRun() if engine.free_run else ClockPacer(period, spec.options.spin_s, engine.catch_up_periods)
 
     pacer = make_pacer()
     free = engine.free_run

@@ -23,7 +23,8 @@ from server.errors import Invalid
 from server.experiments.analysis import verdicts
 from server.experiments.engine import ExperimentManager
 from server.experiments.live import RowBuffer
-from server.loop.client import LoopClient, LoopOptions
+from server.loop.client import LoopClient
+from server.loop.process import LoopOptions
 from server.loop.pump import TelemetryPump
 from server.recording.mcap import read_mcap
 from tests.server.fake_backends import NO_KNOBS

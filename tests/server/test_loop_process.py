@@ -24,7 +24,8 @@ from controller.assist import AssistConfig, AssistMode
 from controller.limiter import LimiterConfig
 from server.errors import Invalid, LoopUnavailable, Unstable
 from server.loop.changes import build_config
-from server.loop.client import LoopClient, LoopOptions
+from server.loop.client import LoopClient
+from server.loop.process import LoopOptions
 from tests.server.conftest import start_server, test_settings
 from tests.server.fake_backends import FAKE, HARDWARE, SLOW_SIM
 from tests.server.processes import ServerProcess, alive, wait_for

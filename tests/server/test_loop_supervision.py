@@ -19,7 +19,7 @@ from controller.loop import LoopCore
 from server.loop import estop_wire
 from server.loop import messages as m
 from server.loop.engine import LoopEngine
-from server.loop.process import LoopSpec, _Supervision
+from server.loop.process import LoopOptions, LoopSpec, _Supervision
 from server.loop.shm import LoopShm, ShmLayout
 from tests.server.fake_backends import FakeBike
 
@@ -35,8 +35,8 @@ def rig() -> Iterator[dict[str, Any]]:
     engine = LoopEngine(bike, core, shm, 1.0 / PERIOD_S)
     server_end, loop_end = Pipe()
     wire_loop, wire_port = estop_wire.pair()
-    spec = LoopSpec(backend="fake", backend_options={}, config=AssistController(config).prepare(config),
-                    limits=LimiterConfig(), sample_hz=1.0 / PERIOD_S, shm_name=shm.name, shm_layout=ShmLayout(),
+    spec = LoopSpec(options=LoopOptions(backend="fake", backend_options={}, sample_hz=1.0 / PERIOD_S),
+                    config=AssistController(config).prepare(config), limits=LimiterConfig(), shm_name=shm.name,
                     parent_pid=0, estop_fd=wire_loop.detach())
     sup = _Supervision(spec, loop_end, engine)
     try:

@@ -19,7 +19,8 @@ from controller.loop import LoopCore, SafeCause, TickInputs
 from controller.sample import Health, SensorSample
 from server.errors import LoopUnavailable
 from server.loop import messages as m
-from server.loop.client import LoopClient, LoopOptions
+from server.loop.client import LoopClient
+from server.loop.process import LoopOptions
 from server.loop.process import MAX_COMMANDS_PER_TICK
 from tests.server.fake_backends import FAKE
 from tests.server.processes import wait_for

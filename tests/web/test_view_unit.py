@@ -122,7 +122,8 @@ def test_preview_of_a_pending_edit_agrees_with_the_guard() -> None:
     from controller.assist import AssistConfig
     from controller.limiter import LimiterConfig
     from server.errors import Unstable
-    from server.loop.client import LoopClient, LoopOptions
+    from server.loop.client import LoopClient
+    from server.loop.process import LoopOptions
     from web.controls import preview_text
 
     loop = LoopClient(LoopOptions(backend="tests.server.fake_backends:FakeBike", backend_options={}, rt_priority=None),
