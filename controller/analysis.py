@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.assist import AssistConfig, AssistMode, controller_state_space
-from controller.models import g_h, g_m, g_r, plant_state_space, zoh
+from controller.models import g_h, g_r, plant_state_space, zoh
 from controller.params import PlantParams
 from controller.sections import Matrix
 
@@ -56,15 +56,6 @@ def continuous_closed_loop_response(
     loop = closed_loop(config, discrete=False, actual_plant=actual_plant)
     s = 2j * np.pi * np.asarray(f_hz, dtype=float)
     return _ss_response(loop.A, loop.B[:, 0], loop.C[0], loop.D[0, 0], s)
-
-
-def eq8_response(config: AssistConfig, s: NDArray[np.complex128]) -> NDArray[np.complex128]:
-    """Eq (8) with the configured target in place of G_R, evaluated from its factors:
-    (G_H − Q·G_H + Q·G_M)/(1 − Q + Q·G_M·Z_T). It is the continuous design loop of the paper's
-    law; damping injection and friction compensation are not in it (`continuous_closed_loop_response` has them)."""
-    plant, q = config.plant, config.q.response(s)
-    gh, gm = g_h(s, plant), g_m(s, plant)
-    return (gh - q * gh + q * gm) / (1.0 - q + q * gm / g_target(s, config))
 
 
 def frequency_response(

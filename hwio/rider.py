@@ -307,10 +307,6 @@ def recorded_profile(path: str) -> Profile:
     return Profile(RECORDED, (), np.array(times + angles, dtype=np.float64))
 
 
-TorqueFn = Callable[[float], float]
-"""t (s) → T_H (N·m)."""
-
-
 def torque_sine_profile(amplitude_nm: float = 0.02, freq_hz: float = 0.2, ramp_s: float = 5.0) -> Profile:
     """T_H = A·sin(2π f t), N·m, faded in linearly over ramp_s (as controller.linear_sim.sine_torque)."""
     amp = _finite("amplitude_nm", amplitude_nm, -50.0, 50.0)

@@ -89,10 +89,6 @@ class SlalomCourse:
     def cone_x_m(self) -> list[float]:
         return [self.first_cone_x_m + i * self.cone_spacing_m for i in range(self.cones)]
 
-    def frequency_rad_s(self, speed_m_s: float) -> float:
-        """The path's angular frequency at a speed, rad/s: one left–right period per two cones."""
-        return math.pi * speed_m_s / self.cone_spacing_m
-
     def lateral_m(self, x_m: float) -> float:
         return course_lateral_m(x_m, self.first_cone_x_m, self.cone_spacing_m, self.lateral_offset_m, self.cones)
 

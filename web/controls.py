@@ -161,11 +161,6 @@ class ClientControls:
 
     # --- access ---------------------------------------------------------------------------
 
-    @property
-    def writes_ok(self) -> bool:
-        """True when this client may change the loop (token matches or none required)."""
-        return self._writes_ok
-
     def _update_lock(self, token: str | None) -> None:
         refusal = self._token_check(token, self._who)
         ok = refusal is None

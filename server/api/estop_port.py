@@ -4,7 +4,7 @@ Through the server, an e-stop waits behind uvicorn's event loop and the interpre
 shares with every other request, the view and the experiments: p99 22–60 ms under the benchmark
 load, and a bare FastAPI request through uvicorn measured p99 1.6–4.5 ms on this VM, idle
 (BENCHMARKS.md, benchmarks/http_floor.py). So `powersteer serve` also listens on a second port
-(settings.estop_port; default the REST port + 1) served by this process, which does nothing
+(settings.estop_port, default 8001; 0 = ephemeral) served by this process, which does nothing
 else: it takes the request, writes one packet on the e-stop wire (server/loop/estop_wire.py)
 and answers when the loop process says which tick wrote 0 N·m. The REST endpoint stays (the
 same e-stop, through the server).

@@ -70,12 +70,10 @@ class LoopEngine:
         self._last_t_s = math.nan
         self.catch_up_periods = catch_up_periods(core.gap_policy.hold_s, self.period_s) if self.paced_by_simulation else 0
         """How many periods a simulated bike's loop may run behind the wall clock, catching up
-        tick by tick (server/loop/pacing.py `catch_up_periods`: as long as a real bike's
-        controller holds its command over a sensor gap, SensorGapPolicy.hold_s, 4 ms). A longer
-        stall (the machine's worst, a stopped process) is not caught up: the bike's time falls behind by it. 0 for
-        real hardware, whose missed cycles are skipped. (Living through missed periods with the
-        command held instead, the DOB stepped once for several periods of the bike: under a
-        steady overrun the forced test configuration latched the oscillation monitor within 3 s.)"""
+        tick by tick, so the controller steps once per period of the bike (server/loop/pacing.py
+        `catch_up_periods`: as long as a real bike's controller holds its command over a sensor
+        gap, SensorGapPolicy.hold_s). A longer stall is not caught up: the bike's time falls
+        behind by it. 0 for real hardware, whose missed cycles are skipped."""
         self.caught_up_periods = 0
         """Missed periods a simulated bike's loop caught up (ticks run late, back to back)."""
         self.dropped_periods = 0
