@@ -1,5 +1,5 @@
-"""Worker processes of the server (the simulation pool, the stability guard): below the server's
-priority, one BLAS thread each, and they end with the server.
+"""Worker processes of the server (the simulation pool, the stability guard, the capture writer: all
+`server.supervised_pool`): below the server's priority, one BLAS thread each, and they end with the server.
 
 Priority: a worker busy with sweeps or guard verdicts must not take the core from the server's
 request path (an e-stop over REST waited 30–400 ms behind an un-niced guard worker judging a

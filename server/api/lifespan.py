@@ -8,8 +8,8 @@ process (the loop client replaces one that dies), the pump that reads its teleme
 the experiment engine and the always-on capture, then the view. Shutdown runs in reverse:
 view, experiments (a running one restores the configuration through the loop), capture,
 pump, loop (torque ramped to zero, backend closed, process ended, shared memory freed; its port
-process ends with it), the e-stop port's socket, guard. A dead guard worker is an event in the
-loop client's log (`StabilityGuard.on_event`), as a dead loop or port process is.
+process ends with it), the e-stop port's socket, guard. A dead guard worker, simulation worker or
+capture writer is an event in the loop client's log (their `on_event`), as a dead loop or port process is.
 """
 
 from __future__ import annotations
@@ -200,7 +200,7 @@ def make_lifespan(settings: Settings) -> Callable[[FastAPI], Any]:
         pump.start()
         data_dir = Path(settings.data_dir)
         app.state.parameter_sets = ParameterStore(data_dir / "parameter_sets")
-        pool = SimPool(settings.sim_workers) if settings.sim_workers != 0 else None
+        pool = SimPool(settings.sim_workers, on_event=loop.events.add) if settings.sim_workers != 0 else None
         lease = LiveLoopLease()  # one live run at a time, experiment or identification
         identification = IdentificationManager(loop, pump, pool, data_dir, lease)
         app.state.identification_lookup = identification.lookup  # POST /api/parameter-sets from_identification

@@ -3,7 +3,8 @@ or a user trigger (POST /api/capture), saved from the loop's telemetry ring.
 
 A `CaptureBuffer` (server/recording/capture.py) reads the shared telemetry ring by index;
 triggers come from the loop client's notifier thread (events) or from a request thread, both
-non-blocking. Files go to data_dir/captures/<session>/capture-NNN-<cause>.mcap, one session
+non-blocking. A death of its writer process is an event of the loop client's log
+("capture_writer_died"). Files go to data_dir/captures/<session>/capture-NNN-<cause>.mcap, one session
 directory per server start so that a restarted server never overwrites earlier captures.
 """
 
@@ -40,7 +41,7 @@ class CaptureService:
         self.buffer = CaptureBuffer(
             loop.telemetry, seconds, 1.0 / loop.period_s, self.session_dir,
             metadata={"backend": loop.backend_name, "session": self.session_dir.name},
-            max_post_s=max(post_s, 5.0), writer_process=True,
+            max_post_s=max(post_s, 5.0), writer_process=True, on_event=loop.events.add,
         )
         self._unsubscribe: Callable[[], None] | None = None
 

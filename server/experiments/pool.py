@@ -7,25 +7,20 @@ loop process runs at SCHED_FIFO and is never preempted by them. Each worker limi
 thread (the matrices are small) and imports the batch engine once, so its compiled kernels are
 loaded before the first job.
 
-A worker that dies (killed, out of memory) breaks the executor; `submit` then replaces it, and the
-jobs that were in it fail with `WorkerLost` — the run that owned them ends "failed" with that cause.
+A worker that dies (killed, out of memory) is replaced at once (`server.supervised_pool`; the new
+one starts with the next job); the jobs that were in its executor fail with `WorkerLost` — the run
+that owned them ends "failed" with that cause — and the death is an event ("sim_worker_died", with
+how it ended) through `on_event`, the server's event log.
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import threading
-import weakref
-from concurrent.futures import Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Future
 from typing import Any, Callable
 
+from server.supervised_pool import SupervisedPool, WorkerDeath, WorkerLost  # noqa: F401 - WorkerLost: the runners catch it from here
 from server.worker_exit import become_background_worker
-
-
-class WorkerLost(RuntimeError):
-    """A worker process died while it held the job."""
 
 
 def _init_worker() -> None:
@@ -42,66 +37,33 @@ class SimPool:
 
     Args:
         workers: processes (default: the CPUs this process may use).
+        on_event: (kind, cause, detail) for a worker's death; the server's event log's `add` (None: not recorded).
     """
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None, on_event: Callable[[str, str, str], None] | None = None) -> None:
         self.workers = workers or len(os.sched_getaffinity(0))
-        if self.workers < 1:
-            raise ValueError("need at least one worker")
-        self._lock = threading.Lock()
-        self._pool: ProcessPoolExecutor | None = None
-        self._owner: weakref.WeakKeyDictionary[Future[Any], ProcessPoolExecutor] = weakref.WeakKeyDictionary()
-        self._closed = False
-
-    def _executor(self) -> ProcessPoolExecutor:
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("the simulation pool is shut down")
-            if self._pool is None:
-                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_init_worker)
-            return self._pool
+        self.on_event = on_event
+        self._pool = SupervisedPool(self.workers, _init_worker, "simulation worker", on_death=self._died)
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future[Any]:
         """Run `fn(*args)` in a worker; read the outcome with `result` (it names a dead worker)."""
-        pool = self._executor()
-        try:
-            future = pool.submit(fn, *args)
-        except BrokenProcessPool:  # found broken at submission: a fresh pool takes the job
-            self._replace(pool)
-            pool = self._executor()
-            future = pool.submit(fn, *args)
-        with self._lock:
-            self._owner[future] = pool
-        return future
+        return self._pool.submit(fn, *args)
 
     def result(self, future: Future[Any], timeout: float | None = None) -> Any:
-        """The job's result; WorkerLost if its worker died (the pool is replaced for later jobs)."""
-        try:
-            return future.result(timeout)
-        except BrokenProcessPool:
-            with self._lock:
-                pool = self._owner.get(future)
-            if pool is not None:
-                self._replace(pool)
-            raise WorkerLost("a simulation worker process died during the job") from None
+        """The job's result; WorkerLost if its worker died (a new one takes later jobs)."""
+        return self._pool.result(future, timeout)
 
     def worker_pids(self) -> list[int]:
         """PIDs of the workers, asked of the workers (at least one job each may run meanwhile)."""
-        futures = [self._executor().submit(_pid) for _ in range(self.workers)]
-        return sorted({f.result(timeout=60.0) for f in futures})
-
-    def _replace(self, broken: ProcessPoolExecutor) -> None:
-        with self._lock:
-            if self._pool is not broken:
-                return
-            self._pool = None
-        broken.shutdown(wait=False, cancel_futures=True)
+        futures = [self._pool.submit(_pid) for _ in range(self.workers)]
+        return sorted({self._pool.result(f, timeout=60.0) for f in futures})
 
     def close(self) -> None:
         """Cancel queued jobs and end the workers (idempotent)."""
-        with self._lock:
-            self._closed = True
-            pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        self._pool.close()
+
+    def _died(self, death: WorkerDeath) -> None:
+        if self.on_event is not None:
+            self.on_event("sim_worker_died", "sim_worker",
+                          f"simulation worker process ended ({death.describe()}); the jobs it held failed (WorkerLost); "
+                          f"a new one starts with the next job (replacement {death.replacement})")

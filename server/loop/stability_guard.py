@@ -11,30 +11,28 @@ before, a slider dragged back, a preview followed by Apply cost nothing the seco
 bounds the work queued: with `max_pending` analyses waiting, a further one is refused with
 `Busy` (503, nothing changed) instead of queueing behind seconds of others.
 
-A worker that dies (killed, out of memory) is replaced on the next request; the request that
-was in flight is answered `Busy`. The death is an event ("guard_worker_died", with how each
-worker ended) through `on_event` — the server's event log — when it is found, that is at that
-request, not at the moment of the death (nothing waits on an idle worker). `workers=0` computes in the calling thread (with the cache
-and the bound): for tools and tests that do not start a server.
+A worker that dies (killed, out of memory) is replaced at once, idle or not
+(`server.supervised_pool`; the new one starts with the next analysis); an analysis that was in
+flight is answered `Busy`. The death is an event ("guard_worker_died", with how it ended) through
+`on_event`, the server's event log. `workers=0` computes in the calling thread (with the cache and
+the bound): for tools and tests that do not start a server.
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import threading
-import time
 from collections import OrderedDict
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Hashable
 
 from controller.assist import AssistConfig
 from controller.robustness import DEFAULT_ENVELOPE, FULL_SEARCH, GUARD_SEARCH, Envelope, RobustReport, SearchSettings, robust_stability
 from server.errors import Busy
 from server.loop.verdict import GuardVerdict, guard, refusal
-from server.worker_exit import become_background_worker, exit_how
+from server.supervised_pool import SupervisedPool, WorkerDeath, WorkerLost
+from server.worker_exit import become_background_worker
 
 DEFAULT_CACHE_SIZE = 256
 """Verdicts kept (a verdict is ≈ 45 kB pickled: ≈ 12 MB at most)."""
@@ -72,29 +70,22 @@ class StabilityGuard:
         self.workers = workers
         self.timeout_s = timeout_s
         self.on_event = on_event
-        self.replaced = 0
-        """Worker pools replaced after a worker died."""
         self._cache_size = cache_size
         self._cache: OrderedDict[Hashable, Any] = OrderedDict()
         self._inflight: dict[Hashable, Future[Any]] = {}
         self._lock = threading.Lock()
         self._slots = threading.BoundedSemaphore(max_pending)
-        self._pool: ProcessPoolExecutor | None = None
-        self._worker_processes: dict[int, Any] = {}
-        """The current pool's worker processes, by PID, as seen after each submit: the pool's own table
-        may already be emptied by its management thread when a death is noticed, and their exit codes
-        are what the death event reports."""
+        self._pool = SupervisedPool(workers, _init_worker, "stability guard worker", on_death=self._died) if workers else None
         self._closed = False
         self.computed = 0
         """Analyses actually run (cache misses)."""
         self.hits = 0
         """Verdicts answered from the cache."""
-        if workers:
-            self._pool = self._new_pool()
 
-    def _new_pool(self) -> ProcessPoolExecutor:
-        # spawn: a fork of the server would copy its threads' locks in whatever state they are
-        return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker)
+    @property
+    def replaced(self) -> int:
+        """Worker pools replaced after a worker died."""
+        return self._pool.replaced if self._pool is not None else 0
 
     # --- what callers use -----------------------------------------------------------------------
 
@@ -135,11 +126,9 @@ class StabilityGuard:
 
     def close(self) -> None:
         """Stop the worker (pending analyses are cancelled); idempotent."""
-        with self._lock:
-            self._closed = True
-            pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        self._closed = True
+        if self._pool is not None:
+            self._pool.close()
 
     # --- the cache, the bound and the worker ---------------------------------------------------------
 
@@ -155,7 +144,7 @@ class StabilityGuard:
         if not self._slots.acquire(blocking=False):
             raise Busy("the stability guard is busy with other changes; nothing was changed, retry shortly")
         try:
-            if self._pool is None and self.workers == 0:
+            if self._pool is None:
                 result = fn(*args)
                 self._store(key, result)
                 return result
@@ -171,32 +160,18 @@ class StabilityGuard:
             self._slots.release()
 
     def _submit(self, fn: Callable[..., Any], *args: Any) -> Future[Any]:
-        with self._lock:
-            if self._closed:
-                raise Busy("the stability guard is shut down")
-            if self._pool is None:
-                self._pool = self._new_pool()
-            pool = self._pool
-        try:
-            future = pool.submit(fn, *args)
-        except BrokenProcessPool:
-            self._replace(pool)
-            raise Busy("the stability guard's worker had died and was restarted; nothing was changed, retry") from None
-        with self._lock:
-            if self._pool is pool:
-                self._worker_processes.update(getattr(pool, "_processes", None) or {})
-        return future
+        assert self._pool is not None
+        if self._closed:
+            raise Busy("the stability guard is shut down")
+        return self._pool.submit(fn, *args)
 
     def _wait(self, key: Hashable, future: Future[Any]) -> Any:
+        assert self._pool is not None
         try:
-            result = future.result(timeout=self.timeout_s)
+            result = self._pool.result(future, timeout=self.timeout_s)
         except FutureTimeout:
             raise Busy(f"the stability guard did not answer within {self.timeout_s:g} s; nothing was changed") from None
-        except BrokenProcessPool:
-            with self._lock:
-                pool = self._pool
-            if pool is not None:
-                self._replace(pool)
+        except WorkerLost:
             raise Busy("the stability guard's worker died; it is restarted; nothing was changed, retry") from None
         self._store(key, result)
         return result
@@ -210,35 +185,14 @@ class StabilityGuard:
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
 
-    def _replace(self, broken: ProcessPoolExecutor) -> None:
-        with self._lock:
-            if self._pool is not broken or self._closed:
-                return
-            self._pool = self._new_pool()
-            self.replaced += 1
-            workers, self._worker_processes = self._worker_processes, {}
-        # how its workers ended (the pool terminates the others once one died: SIGTERM); the pool's
-        # own thread may be reaping them right now (its waitpid wins, ours then reads no code until
-        # that thread has stored it), so give each a moment to report its code
-        ended = []
-        for pid, process in workers.items():
-            process.join(0.5)
-            deadline = time.monotonic() + 0.5
-            while process.exitcode is None and time.monotonic() < deadline:
-                time.sleep(0.01)
-            if process.exitcode is not None:
-                ended.append(f"{pid} {exit_how(process.exitcode)}")
-        broken.shutdown(wait=False, cancel_futures=True)
+    def _died(self, death: WorkerDeath) -> None:
         if self.on_event is not None:
-            try:
-                self.on_event("guard_worker_died", "guard_worker",
-                              f"stability guard worker process ended ({', '.join(ended) or 'how: not known'}); a new one is "
-                              f"started (replacement {self.replaced}); the change it was judging was answered 503, nothing changed")
-            except Exception:  # noqa: BLE001 - the event is a report; the guard must go on
-                pass
+            self.on_event("guard_worker_died", "guard_worker",
+                          f"stability guard worker process ended ({death.describe()}); a new one starts with the next "
+                          f"analysis (replacement {death.replacement}); a change it was judging then was answered 503, nothing changed")
 
     def worker_pid(self) -> int | None:
         """The PID of a worker process, asked of the worker itself (None when computing in-process)."""
-        if self.workers == 0:
+        if self._pool is None:
             return None
-        return int(self._submit(os.getpid).result(timeout=self.timeout_s))
+        return int(self._pool.result(self._submit(os.getpid), timeout=self.timeout_s))

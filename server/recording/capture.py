@@ -11,8 +11,10 @@ Where: with `writer_process` (the server's capture service), in a worker process
 at background priority. Encoding a capture is ≈ 0.3 s of Python per 11 000-row window (JSON per
 tick, an MCAP message each); in the server's thread it held the interpreter lock against the
 API, and every e-stop (a safe-state entry, so a capture) delayed the next e-stop over REST by
-up to 0.4 s (benchmarks/loop_under_load.py, 2026-12-21). A worker that dies or hangs does not
-lose the capture: the capture thread writes it itself. A file is written under a `.part` name
+up to 0.4 s (benchmarks/loop_under_load.py, 2026-12-21). The writer is a `SupervisedPool` of one:
+one that dies is replaced at once (the new one starts with the next capture), one that hangs is
+killed; either is an event ("capture_writer_died", with how it ended) through `on_event`, and the
+capture it held is not lost: the capture thread writes it itself. A file is written under a `.part` name
 and renamed when complete, so a capture file is whole or absent.
 
 Window of a trigger taken when `count` rows had been written: rows ``[count − pre, count + post)``
@@ -24,24 +26,21 @@ ring no longer holds are left out (the file says the window is incomplete).
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 import re
-import signal
 import threading
 import time
 from collections import deque
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from controller.telemetry import TelemetryRing
 from server.recording.mcap import McapSink
+from server.supervised_pool import SupervisedPool, WorkerDeath, WorkerLost
 from server.worker_exit import become_background_worker
 
 WRITER_TIMEOUT_S = 30.0
@@ -84,6 +83,8 @@ class CaptureBuffer:
         start_epoch_ns: wall clock of t_s = 0, ns since the epoch (MCAP log times).
         poll_s: worker wake-up period, s.
         writer_process: encode and write the files in a worker process (module docstring).
+        on_event: (kind, cause, detail) for the writer process's death; the server's event log's `add`
+            (None: not recorded).
     """
 
     def __init__(
@@ -99,6 +100,7 @@ class CaptureBuffer:
         poll_s: float = 0.05,
         max_pending: int = 32,
         writer_process: bool = False,
+        on_event: Callable[[str, str, str], None] | None = None,
     ) -> None:
         if seconds <= 0 or sample_hz <= 0 or max_post_s < 0:
             raise ValueError("seconds and sample_hz must be positive, max_post_s non-negative")
@@ -125,8 +127,8 @@ class CaptureBuffer:
         self._thread: threading.Thread | None = None
         self._seq = 0
         self.writer_process = writer_process
-        self._writer: ProcessPoolExecutor | None = None
-        self._writer_pid: int | None = None
+        self.on_event = on_event
+        self._writer = SupervisedPool(1, become_background_worker, "capture writer", on_death=self._writer_died) if writer_process else None
         self.written_here = 0
         """Captures the writer process failed to write (died, hung) that this thread wrote instead."""
 
@@ -165,8 +167,7 @@ class CaptureBuffer:
         else:
             self._save_ready(final=True)
         if self._writer is not None:
-            self._writer.shutdown(wait=True, cancel_futures=True)
-            self._writer = self._writer_pid = None
+            self._writer.close()
         return list(self.saved)
 
     # --- worker --------------------------------------------------------------------------
@@ -222,34 +223,26 @@ class CaptureBuffer:
         self.saved.append(self._write_file(path, metadata, trig, rows))
 
     def _write_file(self, path: Path, metadata: dict[str, Any], trig: _Trigger, rows: np.ndarray) -> Path:
-        if self.writer_process:
+        if self._writer is not None:
+            future = self._writer.submit(write_capture, path, self.start_epoch_ns, metadata, trig, rows)
             try:
-                return self._writer_process().submit(write_capture, path, self.start_epoch_ns, metadata, trig, rows).result(WRITER_TIMEOUT_S)
-            except (BrokenProcessPool, FutureTimeout) as exc:
-                # the worker died or hangs: a new one for the next capture, this one written here
-                self._end_writer()
+                return self._writer.result(future, WRITER_TIMEOUT_S)
+            except (WorkerLost, FutureTimeout) as exc:
+                if isinstance(exc, FutureTimeout):  # hung: killed (a new one for the next capture), this one written here
+                    self._writer.kill(future, f"no answer within {WRITER_TIMEOUT_S:g} s")
                 self.written_here += 1
                 self.errors.append(f"capture writer process failed ({type(exc).__name__}); {path.name} written by the server")
         return write_capture(path, self.start_epoch_ns, metadata, trig, rows)
 
     @property
     def writer_pid(self) -> int | None:
-        """The writer process's PID (None before the first capture, or without `writer_process`)."""
-        return self._writer_pid
+        """The writer process's PID (None before the first capture, after its death until the next,
+        or without `writer_process`)."""
+        pids = self._writer.pids() if self._writer is not None else []
+        return pids[0] if pids else None
 
-    def _writer_process(self) -> ProcessPoolExecutor:
-        """The writer process, started at the first capture (its PID noted, to kill it if it hangs)."""
-        if self._writer is None:
-            self._writer = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=become_background_worker)
-            self._writer_pid = self._writer.submit(os.getpid).result(WRITER_TIMEOUT_S)
-        return self._writer
-
-    def _end_writer(self) -> None:
-        writer, pid, self._writer, self._writer_pid = self._writer, self._writer_pid, None, None
-        if writer is not None:
-            writer.shutdown(wait=False, cancel_futures=True)
-        if pid is not None:
-            try:
-                os.kill(pid, signal.SIGKILL)  # a hung writer would keep the pool's shutdown waiting
-            except OSError:
-                pass
+    def _writer_died(self, death: WorkerDeath) -> None:
+        if self.on_event is not None:
+            self.on_event("capture_writer_died", "capture_writer",
+                          f"capture writer process ended ({death.describe()}); a capture it held is written by the server; "
+                          f"a new one starts with the next capture (replacement {death.replacement})")

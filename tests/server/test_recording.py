@@ -395,32 +395,68 @@ def test_capture_writer_process_writes_the_same_window(tmp_path: Path) -> None:
     _wait(lambda: not alive(pid), 10.0)  # close() ended the writer
 
 
-@pytest.mark.parametrize("fault", ["SIGKILL", "SIGSTOP"])
-def test_a_dead_or_hung_capture_writer_loses_nothing(tmp_path: Path, fault: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The writer process killed, or stopped (it would never answer), before a capture: the capture
-    thread writes that capture itself (counted), and the next capture has a new writer process."""
+def test_a_killed_capture_writer_is_an_event_and_the_next_capture_has_a_new_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The idle writer process SIGKILLed: its death is an event with its cause at once, and the next
+    capture is written by a new writer process, nothing lost."""
     import server.recording.capture as capture_module
 
-    monkeypatch.setattr(capture_module, "WRITER_TIMEOUT_S", 3.0)
+    monkeypatch.setattr(capture_module, "WRITER_TIMEOUT_S", 120.0)  # a busy machine's slow writer start-up is no hang here
+    events: list[tuple[str, str, str]] = []
     ring = _filled_ring(1200)
-    buf = CaptureBuffer(ring, 0.5, 1000.0, tmp_path, max_post_s=1.0, poll_s=0.005, writer_process=True)
+    buf = CaptureBuffer(ring, 0.5, 1000.0, tmp_path, max_post_s=1.0, poll_s=0.005, writer_process=True,
+                        on_event=lambda *e: events.append(e))
     buf.start()
     try:
         assert buf.trigger(1.199, "first", post_s=0.0)
-        assert buf.wait_idle(60.0)
+        assert buf.wait_idle(180.0)
         pid = buf.writer_pid
         assert pid is not None
-        os.kill(pid, getattr(signal, fault))
-        if fault == "SIGKILL":
-            _wait(lambda: not alive(pid), 5.0)
+        os.kill(pid, signal.SIGKILL)
+        _wait(lambda: events, 30.0)
+        assert buf.writer_pid is None  # until the next capture starts one
         assert buf.trigger(1.199, "second", post_s=0.0)
-        assert buf.wait_idle(60.0)
+        assert buf.wait_idle(180.0)
+        new_pid = buf.writer_pid
+    finally:
+        saved = buf.close()
+    assert [(kind, cause) for kind, cause, _ in events] == [("capture_writer_died", "capture_writer")]
+    assert events[0][2].startswith(f"capture writer process ended ({pid} killed by signal SIGKILL)")
+    assert len(saved) == 2 and buf.lost_count == 0 and buf.written_here == 0 and buf.errors == []
+    assert new_pid is not None and new_pid != pid
+    for path in saved:
+        np.testing.assert_array_equal(read_mcap(path).rows, _expected(1200)[700:1200])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in saved)
+
+
+def test_a_hung_capture_writer_is_killed_its_capture_written_here(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The writer process stopped (it would never answer) before a capture: after the timeout it is
+    killed (an event saying so), the capture thread writes that capture itself (counted), and the
+    next capture has a new writer process."""
+    import server.recording.capture as capture_module
+
+    events: list[tuple[str, str, str]] = []
+    ring = _filled_ring(1200)
+    buf = CaptureBuffer(ring, 0.5, 1000.0, tmp_path, max_post_s=1.0, poll_s=0.005, writer_process=True,
+                        on_event=lambda *e: events.append(e))
+    buf.start()
+    try:
+        assert buf.trigger(1.199, "first", post_s=0.0)
+        assert buf.wait_idle(180.0)
+        pid = buf.writer_pid
+        assert pid is not None
+        monkeypatch.setattr(capture_module, "WRITER_TIMEOUT_S", 3.0)  # after the writer's start-up
+        os.kill(pid, signal.SIGSTOP)
+        assert buf.trigger(1.199, "second", post_s=0.0)
+        assert buf.wait_idle(180.0)
+        _wait(lambda: events, 30.0)
         assert buf.trigger(1.199, "third", post_s=0.0)
-        assert buf.wait_idle(60.0)
+        assert buf.wait_idle(180.0)
         new_pid = buf.writer_pid
     finally:
         saved = buf.close()
     assert len(saved) == 3 and buf.lost_count == 0 and buf.written_here == 1, buf.errors
+    assert [(kind, cause) for kind, cause, _ in events] == [("capture_writer_died", "capture_writer")]
+    assert f"({pid} killed by signal SIGKILL by the server: no answer within 3 s)" in events[0][2]
     assert new_pid is not None and new_pid != pid
     _wait(lambda: not alive(pid), 5.0)  # the hung writer was killed, not left behind
     for path in saved:

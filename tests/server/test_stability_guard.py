@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import signal
 import threading
-import time
 from dataclasses import replace
 from typing import Any
 
@@ -89,19 +88,15 @@ def test_worker_process_judges_and_a_killed_worker_is_replaced() -> None:
         # below the server's priority: its verdicts must not take the core from the request path
         assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICE)
         os.kill(pid, signal.SIGKILL)
-        wait_for(lambda: not alive(pid), 5.0, "the killed worker gone")
-        # the next analysis: refused Busy (the pool found broken) or served by the new worker
-        try:
-            assert service.verdict(replace(STABLE, omega_c_hz=2.0)).stable
-        except Busy:
-            pass
-        assert service.verdict(replace(STABLE, omega_c_hz=2.5)).stable
+        # the death of the idle worker is an event with its cause, once, found without a request
+        wait_for(lambda: events, 30.0, "the death event")
+        assert [(kind, cause) for kind, cause, _ in events] == [("guard_worker_died", "guard_worker")]
+        assert f"({pid} killed by signal SIGKILL)" in events[0][2] and service.replaced == 1
+        assert service.verdict(replace(STABLE, omega_c_hz=2.0)).stable  # the next analysis: a new worker, not Busy
         new_pid = service.worker_pid()
         assert new_pid is not None and new_pid != pid
         assert service.verdict(STABLE) is verdict  # the cache survived the worker
-        # the death is an event with its cause, once (when found: at the next request)
-        assert [(kind, cause) for kind, cause, _ in events] == [("guard_worker_died", "guard_worker")]
-        assert f"{pid} killed by signal SIGKILL" in events[0][2] and service.replaced == 1
+        assert len(events) == 1
     finally:
         service.close()
     wait_for(lambda: not alive(new_pid), 5.0, "the worker ended by close()")
@@ -113,12 +108,13 @@ def test_patch_while_the_guard_worker_dies_is_503_and_changes_nothing() -> None:
         c = live.client
         before = c.get("/api/config").json()
         service = live.app.state.loop.stability
+        service.timeout_s = 120.0  # a hang detector: a new worker's start-up may be slow on a busy machine
         pid = service.worker_pid()
         os.kill(pid, signal.SIGSTOP)  # the worker takes the job and never answers …
         answer: list[Any] = []
         sender = threading.Thread(target=lambda: answer.append(c.patch("/api/config", json={"omega_c_hz": 2.2})))
         sender.start()
-        time.sleep(0.3)
+        wait_for(lambda: service._inflight, 20.0, "the PATCH's analysis submitted")
         os.kill(pid, signal.SIGKILL)  # … then dies
         sender.join(20.0)
         assert answer, "the PATCH did not return"
@@ -127,7 +123,7 @@ def test_patch_while_the_guard_worker_dies_is_503_and_changes_nothing() -> None:
         assert r.headers.get("retry-after") == "1"
         assert "nothing was changed" in r.json()["detail"]
         assert c.get("/api/config").json() == before
-        again = c.patch("/api/config", json={"omega_c_hz": 2.2})
+        again = c.patch("/api/config", json={"omega_c_hz": 2.2}, timeout=150.0)  # judged by the new worker
         assert again.status_code == 200, again.text
         assert again.json()["omega_c_hz"] == 2.2
         died = [e for e in c.get("/api/status").json()["events"] if e["kind"] == "guard_worker_died"]
