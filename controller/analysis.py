@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -333,7 +334,8 @@ def matching_band_hz(config: AssistConfig, tol_db: float = 1.0, tol_deg: float =
     rider feels the handlebar the tuning promises."""
     f = np.logspace(-3, math.log10(0.45 * config.sample_hz), 600)
     cl = discrete_closed_loop_response(config, f)
-    ratio = cl / g_target(2j * np.pi * f, config)
+    # a complex scalar times a float64 array is complex128 (numpy's stubs say complexfloating[Any, Any])
+    ratio = cl / g_target(cast(NDArray[np.complex128], 2j * np.pi * f), config)
     ok = (np.abs(20 * np.log10(np.abs(ratio))) <= tol_db) & (np.abs(np.degrees(np.angle(ratio))) <= tol_deg)
     if not ok[0]:
         return 0.0
@@ -407,7 +409,7 @@ def target_match(
 ) -> TargetMatch:
     """Gain and phase of the closed loop against its own target G_T over [f_lo_hz, f_hi_hz]."""
     f = np.logspace(math.log10(f_lo_hz), math.log10(f_hi_hz), n)
-    s = 2j * np.pi * f
+    s = cast(NDArray[np.complex128], 2j * np.pi * f)  # complex128, as in `matching_band_hz`
     target = g_target(s, config)
 
     def errors(response: NDArray[np.complex128]) -> tuple[float, float]:

@@ -410,7 +410,7 @@ def law_weights(config: AssistConfig) -> tuple[dict[str, float], float, float]:
 
 
 @kernel("float64(float64, float64, float64)")
-def friction_compensation_torque_nm(velocity_rad_s, amplitude_nm, velocity_scale_rad_s):  # type: ignore[no-untyped-def]
+def friction_compensation_torque_nm(velocity_rad_s, amplitude_nm, velocity_scale_rad_s):
     """T_fc = f_c·ω̂/(ω_s + |ω̂|), N·m: a smooth f_c·sign(ω̂), |T_fc| < f_c, slope f_c/ω_s at rest.
 
     A rational function rather than tanh so a compiled tick needs no library call.
@@ -434,7 +434,7 @@ PLAN_SIZE = PLAN_VELOCITY_SLOT + 1
 
 
 @kernel("UniTuple(float64, 2)(float64[:, ::1], float64[:, ::1], int64[:, ::1], int64, float64[::1], float64[::1], float64, float64)")
-def controller_compute(coef, state, bounds, n_theta, plan, outputs, theta_h_rad, rider_torque_sensor_nm):  # type: ignore[no-untyped-def]
+def controller_compute(coef, state, bounds, n_theta, plan, outputs, theta_h_rad, rider_torque_sensor_nm):
     """One tick of `AssistController.compute`: (T_M of the law, T̂_H), N·m.
 
     `bounds[slot]` are the rows of each block, the `n_theta` angle-fed blocks first: those are
@@ -461,7 +461,7 @@ def controller_compute(coef, state, bounds, n_theta, plan, outputs, theta_h_rad,
 
 
 @kernel("void(float64[:, ::1], float64[:, ::1], int64[:, ::1], int64, float64)")
-def controller_commit(coef, state, bounds, n_theta, motor_torque_applied_nm):  # type: ignore[no-untyped-def]
+def controller_commit(coef, state, bounds, n_theta, motor_torque_applied_nm):
     """One tick of `AssistController.commit`: advance the torque-fed blocks with the applied T_M (N·m)."""
     for slot in range(n_theta, bounds.shape[0]):
         cascade_step(coef, state, bounds[slot, 0], bounds[slot, 1], motor_torque_applied_nm)

@@ -235,7 +235,7 @@ def new_state() -> NDArray[np.float64]:
 
 
 @kernel("float64(float64)")
-def speed_taper(speed_m_s):  # type: ignore[no-untyped-def]
+def speed_taper(speed_m_s):
     """The assist gains' factor at a speed (m/s): 1 up to TAPER_START_M_S, TAPER_FLOOR from TAPER_END_M_S."""
     if speed_m_s <= TAPER_START_M_S:
         return 1.0
@@ -245,7 +245,7 @@ def speed_taper(speed_m_s):  # type: ignore[no-untyped-def]
 
 
 @kernel("void(float64[::1], float64[::1], float64)")
-def _locate(bp, bs, speed_m_s):  # type: ignore[no-untyped-def]
+def _locate(bp, bs, speed_m_s):
     """Grid cell and bilinear weights of (speed, load) into bs[BS_I0 …]: indices of the low corner."""
     v_step, m_step = 0.5, 2.5
     nv, nm = 21, 7
@@ -271,7 +271,7 @@ def _locate(bp, bs, speed_m_s):  # type: ignore[no-untyped-def]
 
 
 @kernel("float64(float64[::1], float64[::1], int64)")
-def _entry(table, bs, k):  # type: ignore[no-untyped-def]
+def _entry(table, bs, k):
     """Entry k of a grid point's block, interpolated bilinearly at the located cell."""
     nm = 7
     i0, j0 = int(bs[BS_I0]), int(bs[BS_I1])
@@ -284,7 +284,7 @@ def _entry(table, bs, k):  # type: ignore[no-untyped-def]
 
 
 @kernel("void(float64[::1], float64[::1], float64, float64, float64, boolean)")
-def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s, learning):  # type: ignore[no-untyped-def]
+def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s, learning):
     """One step of the load estimator (see the module docstring): its filters always, the sums and
     bs[BS_LOAD] only while `learning`."""
     h, w, z = bp[BP_DT], bp[BP_FILTER_W], bp[BP_FILTER_Z]
@@ -312,7 +312,7 @@ def _learn_load(bp, bs, roll_rad, steer_rad, speed_m_s, learning):  # type: igno
 
 
 @kernel("UniTuple(float64, 2)(float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64)")
-def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate_rad_s, speed_m_s):  # type: ignore[no-untyped-def]
+def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate_rad_s, speed_m_s):
     """One tick: (T_bike N·m, T̂_H N·m) from the sample; updates the observer, the load and the blend.
 
     Invariants: the blend bs[BS_BLEND] stays in [0, 1] and moves by at most BP_BLEND_RATE per tick;
@@ -400,7 +400,7 @@ def bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate
 
 
 @kernel("void(float64[::1], float64[::1], float64[::1], float64)")
-def bicycle_commit(table, bp, bs, motor_torque_applied_nm):  # type: ignore[no-untyped-def]
+def bicycle_commit(table, bp, bs, motor_torque_applied_nm):
     """x̂⁻ = A_d·x̂ + B_d·T_M with the applied T_M (N·m), at the cell `bicycle_compute` located."""
     if bs[BS_VALID] == 0.0:
         return
@@ -415,7 +415,7 @@ def bicycle_commit(table, bp, bs, motor_torque_applied_nm):  # type: ignore[no-u
 
 
 @kernel("UniTuple(float64, 2)(float64[::1], float64[::1], float64[::1], float64, float64, float64, float64, float64, float64, float64)")
-def blend_bicycle(table, bp, bs, command_nm, estimate_nm, theta_h_rad, theta_m_rad, roll_rad, roll_rate_rad_s, speed_m_s):  # type: ignore[no-untyped-def]
+def blend_bicycle(table, bp, bs, command_nm, estimate_nm, theta_h_rad, theta_m_rad, roll_rad, roll_rate_rad_s, speed_m_s):
     """The bicycle law's tick on top of the standstill law's (T_M, T̂_H) (N·m): both blended by s,
     T = T_standstill + s·(T_bike − T_standstill), with s after this tick's schedule step."""
     bike_command, bike_estimate = bicycle_compute(table, bp, bs, theta_h_rad, theta_m_rad, roll_rad, roll_rate_rad_s,

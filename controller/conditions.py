@@ -247,21 +247,23 @@ def named_condition(
         raise ValueError(f"unknown condition {name!r}; known: {list(NAMED)}")
     if name not in ASSISTED and (assist_mode is not None or omega_c_hz is not None or proportional_gain is not None or law):
         raise ValueError(f"condition {name} is 'assist off' by definition; the law can be chosen for {sorted(ASSISTED)}")
-    law = {"assist_mode": assist_mode or "dob", "omega_c_hz": omega_c_hz, "proportional_gain": proportional_gain,
-           "law": dict(law or {})}
-    law_text = _law_text(law["assist_mode"], omega_c_hz, proportional_gain, law["law"])
+    mode = assist_mode or "dob"
+    tuning = dict(law or {})
+    law_kw: dict[str, Any] = {"assist_mode": mode, "omega_c_hz": omega_c_hz, "proportional_gain": proportional_gain,
+                              "law": tuning}
+    law_text = _law_text(mode, omega_c_hz, proportional_gain, tuning)
     if name == "1":
         spec = ConditionSpec("1", "condition 1: no mass, assist off", 0.0, "off", paper_range_nm=PAPER_RANGES_NM["1"])
     elif name == "2":
         spec = ConditionSpec("2", "condition 2: 10 kg, assist off", 10.0, "off", paper_range_nm=PAPER_RANGES_NM["2"])
     elif name == "3":
-        spec = ConditionSpec("3", f"condition 3: 10 kg, {law_text}", 10.0, paper_range_nm=PAPER_RANGES_NM["3"], **law)
+        spec = ConditionSpec("3", f"condition 3: 10 kg, {law_text}", 10.0, paper_range_nm=PAPER_RANGES_NM["3"], **law_kw)
     elif name == "slalom":
         course_s = (SLALOM_FIRST_CONE_M + SLALOM_CONE_SPACING_M * SLALOM_CONES) / SLALOM_SPEED_M_S
         spec = ConditionSpec(
             "slalom", f"slalom: 10 kg, {SLALOM_SPEED_M_S:g} m/s, {SLALOM_CONES} cones {SLALOM_CONE_SPACING_M:g} m apart, {law_text}",
             10.0, rider_profile="slalom", rider_params={}, sim_knobs={"ground": {"speed_m_s": SLALOM_SPEED_M_S}},
-            duration_s=round(course_s, 1), **law,
+            duration_s=round(course_s, 1), **law_kw,
         )
     elif name == "frf_assist":
         exc = excitation or ChirpExcitation()
@@ -269,7 +271,7 @@ def named_condition(
             "frf_assist", f"assist-path frequency response: 10 kg, torque chirp {exc.f0_hz:g}–{exc.f1_hz:g} Hz on T_M, {law_text}",
             10.0, rider_profile="torque_sine", rider_params={"amplitude_nm": 0.0},  # hands off the bar
             sim_knobs={"dry_friction_scale": 0.0, "ground": {"scrub_lever_m": 0.0}},
-            duration_s=DEFAULT_SETTLE_S + 3.0 * exc.period_s, excitation=exc, injection="assist", **law,
+            duration_s=DEFAULT_SETTLE_S + 3.0 * exc.period_s, excitation=exc, injection="assist", **law_kw,
         )
     else:
         exc = excitation or ChirpExcitation()
@@ -278,7 +280,7 @@ def named_condition(
             10.0, rider_profile="torque_chirp", rider_params=exc.params(),
             # the model is linear and has no ground torque: switch off dry friction and the tyre scrub
             sim_knobs={"dry_friction_scale": 0.0, "ground": {"scrub_lever_m": 0.0}},
-            duration_s=DEFAULT_SETTLE_S + 3.0 * exc.period_s, excitation=exc, sim_only=True, **law,
+            duration_s=DEFAULT_SETTLE_S + 3.0 * exc.period_s, excitation=exc, sim_only=True, **law_kw,
         )
     if duration_s is not None:
         spec = replace(spec, duration_s=duration_s, settle_s=min(spec.settle_s, 0.5 * duration_s))

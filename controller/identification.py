@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -229,7 +229,8 @@ def _linear_fit(X: Array, y: Array, block: NDArray[np.int64], sensitivity: Array
     """OLS of y on X with the cluster-robust (CR1) covariance over the blocks `block` (one label
     per row, contiguous in time), plus ∂coef/∂k·var_k·∂coef/∂kᵀ when y depends linearly on an
     uncertain k through `sensitivity` = ∂y/∂k."""
-    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    solution, *_ = np.linalg.lstsq(X, y, rcond=None)
+    coef = cast(Array, solution)  # float64 for float64 X and y (numpy's stubs say floating[Any])
     residuals = y - X @ coef
     bread = np.linalg.inv(X.T @ X)
     labels, index = np.unique(block, return_inverse=True)

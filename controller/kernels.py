@@ -70,6 +70,7 @@ class _StampedByAllKernelSources:
     """Mixin for numba's cache locators: the source stamp also holds KERNEL_SOURCES_DIGEST."""
 
     def get_source_stamp(self) -> Any:
+        # ignore[misc]: a mixin's super(); mypy cannot see the numba locator it is mixed into
         return (super().get_source_stamp(), KERNEL_SOURCES_DIGEST)  # type: ignore[misc]
 
 
@@ -97,10 +98,13 @@ def kernel(signature: str) -> Callable[[Callable[..., Any]], Any]:
     """Compile a kernel (see the module docstring) for exactly `signature` (numba's type syntax)."""
 
     def compile_kernel(function: Callable[..., Any]) -> Any:
-        if numba.config.DISABLE_JIT:  # NUMBA_DISABLE_JIT=1 (debugging): the plain Python function
+        # NUMBA_DISABLE_JIT=1 (debugging): the plain Python function. (numba.config sets its options
+        # into the module's globals from the environment at import, out of mypy's sight.)
+        if numba.config.DISABLE_JIT:  # type: ignore[attr-defined]
             return function
         dispatcher = numba.njit(nogil=True)(function)
-        dispatcher._cache = _KernelCache(function)  # what cache=True would set, with the stamp above
+        # what cache=True would set, with the stamp above (a private attribute, not in numba's types)
+        dispatcher._cache = _KernelCache(function)  # type: ignore[attr-defined]
         dispatcher.compile(signature)
         dispatcher.disable_compile()  # this signature only, as numba.njit(signature) does
         return dispatcher

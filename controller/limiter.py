@@ -70,7 +70,7 @@ class LimiterOutput:
 
 
 @kernel("float64(float64, float64)")
-def _clamp(value, bound):  # type: ignore[no-untyped-def]
+def _clamp(value, bound):
     """min(max(value, −bound), bound), NaN passing through, Python's min/max written out."""
     low = -bound
     value = low if low > value else value  # = max(value, low): max keeps its first argument unless beaten
@@ -85,7 +85,7 @@ ST_SIZE = 3
 
 
 @kernel("Tuple((float64, boolean, boolean))(float64[::1], float64[::1], float64, float64, boolean, boolean)")
-def limiter_step(cfg, st, command_nm, dt_s, safe, cut):  # type: ignore[no-untyped-def]
+def limiter_step(cfg, st, command_nm, dt_s, safe, cut):
     """One `TorqueLimiter.step` on the arrays: (applied_nm, saturated, nonfinite)."""
     nonfinite = not math.isfinite(command_nm)
     if cut:

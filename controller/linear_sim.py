@@ -79,7 +79,7 @@ def simulate(
     """
     dt = config.dt_s
     n = int(round(duration_s / dt))
-    t = np.arange(n) * dt
+    t = np.arange(n, dtype=np.float64) * dt
     torque = (rider_torque or sine_torque())(t)
     plant = actual_plant or config.plant
 

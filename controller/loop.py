@@ -456,12 +456,14 @@ class LoopCore:
         if silent and self._unsupervised_since is None:
             self._unsupervised_since = inputs.wall_t
             self.supervisor_gaps += 1
+            assert age is not None  # silent: an age past ramp_s
             self.events.append(Event(inputs.wall_t, "supervisor_silent", "supervisor",
-                                     f"no heartbeat for {age * 1e3:.0f} ms; assist ramping down", sample_t_s))  # type: ignore[operator]
+                                     f"no heartbeat for {age * 1e3:.0f} ms; assist ramping down", sample_t_s))
         elif not silent and self._unsupervised_since is not None:
+            assert policy is not None  # a silence began, which takes a policy
             lasted = inputs.wall_t - self._unsupervised_since
             self.events.append(Event(inputs.wall_t, "supervisor_gap", "supervisor",
-                                     f"the server was silent for more than {policy.ramp_s * 1e3:.0f} ms "  # type: ignore[union-attr]
+                                     f"the server was silent for more than {policy.ramp_s * 1e3:.0f} ms "
                                      f"(assist ramped down for {lasted * 1e3:.0f} ms)", sample_t_s))
             self._unsupervised_since = None
         return silent
@@ -522,7 +524,8 @@ class LoopCore:
                 self._needs_settle = True
                 self.nonfinite_resets += 1
         if self.monitor is not None and computed and not self.safety.latched:
-            if self.monitor.update(sample.theta_h_rad, limited.applied_nm, limited.saturated) is not OscillationReason.NONE:  # type: ignore[union-attr]
+            assert sample is not None  # computed: there was a sample
+            if self.monitor.update(sample.theta_h_rad, limited.applied_nm, limited.saturated) is not OscillationReason.NONE:
                 self.enter_safe_state(SafeCause.OSCILLATION, self.monitor.detail, t, st)
         self.ticks += 1
         safe = self.safety.latched

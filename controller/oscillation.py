@@ -194,7 +194,7 @@ REASON_CODES = (OscillationReason.NONE, OscillationReason.LIMITER_ALTERNATION, O
 
 
 @kernel("float64(float64[::1], int64, float64, float64, float64, float64)")
-def alternation_feed(st, base, threshold, max_ticks, value, tick):  # type: ignore[no-untyped-def]
+def alternation_feed(st, base, threshold, max_ticks, value, tick):
     """The count of consecutive fast alternations after this sample (counter at `base` of `st`).
 
     An alternation is the signal entering the opposite side (beyond ∓threshold); its duration is
@@ -224,7 +224,7 @@ def alternation_feed(st, base, threshold, max_ticks, value, tick):  # type: igno
 
 
 @kernel("float64(float64[::1], float64[::1], float64, float64, float64)")
-def bang_bang_feed(cfg, st, theta_h_rad, side, tick):  # type: ignore[no-untyped-def]
+def bang_bang_feed(cfg, st, theta_h_rad, side, tick):
     """The bang–bang chain after a tick held at the limit on `side` (+1 or −1, |T_M| above the threshold).
 
     An entry at the opposite limit continues the chain when it comes within max_bang_bang_ticks of
@@ -259,7 +259,7 @@ def bang_bang_feed(cfg, st, theta_h_rad, side, tick):  # type: ignore[no-untyped
 
 
 @kernel("int64(float64[::1], float64[::1], int64, int64)")
-def _trip(cfg, st, reason, counter):  # type: ignore[no-untyped-def]
+def _trip(cfg, st, reason, counter):
     """Latch `reason` with the tripping counter's frequency (from its mean half-period)."""
     st[ST_REASON] = reason
     span = st[counter + C_SPAN_TICKS]
@@ -268,7 +268,7 @@ def _trip(cfg, st, reason, counter):  # type: ignore[no-untyped-def]
 
 
 @kernel("int64(float64[::1], float64[::1], float64, float64, boolean)")
-def oscillation_update(cfg, st, theta_h_rad, motor_torque_applied_nm, saturated):  # type: ignore[no-untyped-def]
+def oscillation_update(cfg, st, theta_h_rad, motor_torque_applied_nm, saturated):
     """One `OscillationMonitor.update` on the arrays; the index of the reason in REASON_CODES."""
     if st[ST_REASON] != 0.0:
         return int(st[ST_REASON])

@@ -166,7 +166,7 @@ def _plant(load_kg: float, speed_m_s: float, config: AssistConfig, arms: tuple[f
     return ad, bd[:, 0], cy, sensor
 
 
-def _sigma(eig: NDArray[np.complex128], dt_s: float) -> tuple[float, float, float]:
+def _sigma(eig: NDArray[np.inexact[Any]], dt_s: float) -> tuple[float, float, float]:
     """(largest Re s, its |Im s|/2π Hz, largest Re s above STEERING_BAND_HZ) of discrete
     eigenvalues, 1/s (a pole at z = 0 decays at once; −inf when no mode is that fast)."""
     z = eig[np.abs(eig) > 1e-12]
@@ -260,8 +260,8 @@ def rolling_guard(config: AssistConfig, envelope: RollingEnvelope = DEFAULT_ROLL
                             observed = {min(max(load + e, 0.0), ba.LOAD_MAX_KG) for e in (-LOAD_ESTIMATE_ERROR_KG, 0.0, LOAD_ESTIMATE_ERROR_KG)}
                         else:
                             observed = {law.seat_load_kg}
-                        for m_obs in sorted(observed):
-                            loops.append(("bicycle", m_obs, _bicycle_law_loop(config, plant, v, m_obs, delay)))
+                        for m in sorted(observed):
+                            loops.append(("bicycle", m, _bicycle_law_loop(config, plant, v, m, delay)))
                     if not loops:
                         loops.append(("off", None, plant[0]))
                     for name, m_obs, a in loops:

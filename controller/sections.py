@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Literal, Sequence
+from typing import Any, Literal, Sequence, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -141,20 +141,24 @@ def discretize_section(spec: SectionSpec, dt_s: float, method: DiscretizationMet
 
     A, B, C, D = spec.continuous()
     Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, C, D), dt_map, method=method)
-    coef = dict(
-        spec=spec,
-        method=method,
-        a=tuple(float(v) for v in np.ravel(Ad)),
-        b=tuple(float(v) for v in np.ravel(Bd)),
-        c=tuple(float(v) for v in np.ravel(Cd)),
-        d=float(np.ravel(Dd)[0]),
-    )
+    a, b, c, d = _floats4(Ad), _floats2(Bd), _floats2(Cd), float(np.ravel(Dd)[0])
     if method == "bilinear":
         M = np.eye(2) - 0.5 * dt_map * A
-        coef["m"] = tuple(float(v) for v in M.ravel())
-        coef["m_inv"] = tuple(float(v) for v in np.linalg.inv(M).ravel())
-        coef["h"] = tuple(float(v) for v in (0.5 * dt_map * B[:, 0]))
-    return SectionCoefficients(**coef)  # type: ignore[arg-type]
+        return SectionCoefficients(spec, method, a, b, c, d, m=_floats4(M), m_inv=_floats4(np.linalg.inv(M)),
+                                   h=_floats2(0.5 * dt_map * B[:, 0]))
+    return SectionCoefficients(spec, method, a, b, c, d)
+
+
+def _floats2(values: NDArray[np.floating[Any]]) -> tuple[float, float]:
+    """The two entries of a 2-vector (or 1×2 / 2×1 matrix) as floats."""
+    v0, v1 = (float(v) for v in np.ravel(values))
+    return v0, v1
+
+
+def _floats4(values: NDArray[np.floating[Any]]) -> tuple[float, float, float, float]:
+    """The four entries of a 2×2 matrix, row-major, as floats."""
+    v0, v1, v2, v3 = (float(v) for v in np.ravel(values))
+    return v0, v1, v2, v3
 
 
 # Column layout of the section arrays (one row per section).
@@ -165,7 +169,7 @@ STATE_SIZE = 3
 
 
 @kernel("float64(float64[:, ::1], float64[:, ::1], int64, int64, float64)")
-def cascade_output(coef, state, start, stop, u):  # type: ignore[no-untyped-def]
+def cascade_output(coef, state, start, stop, u):
     """y(k) of sections start…stop−1 in series for input u(k); the state is not touched."""
     for i in range(start, stop):
         u = coef[i, COEF_C1] * state[i, STATE_X1] + coef[i, COEF_C2] * state[i, STATE_X2] + coef[i, COEF_D] * u
@@ -173,7 +177,7 @@ def cascade_output(coef, state, start, stop, u):  # type: ignore[no-untyped-def]
 
 
 @kernel("float64(float64[:, ::1], float64[:, ::1], int64, int64, float64)")
-def cascade_step(coef, state, start, stop, u):  # type: ignore[no-untyped-def]
+def cascade_step(coef, state, start, stop, u):
     """`cascade_output`, then advance every section ξ(k) → ξ(k+1), in one pass; returns y(k)."""
     for i in range(start, stop):
         x1 = state[i, STATE_X1]
@@ -187,7 +191,7 @@ def cascade_step(coef, state, start, stop, u):  # type: ignore[no-untyped-def]
 
 
 @kernel("boolean(float64[:, ::1])")
-def states_finite(state):  # type: ignore[no-untyped-def]
+def states_finite(state):
     """True when every section's x1 and x2 are finite."""
     for i in range(state.shape[0]):
         if not (math.isfinite(state[i, STATE_X1]) and math.isfinite(state[i, STATE_X2])):
@@ -376,9 +380,10 @@ class SectionCascade:
         methods = [first_method or method] + [method] * (len(specs) - 1)
         coef, state, start = storage if storage is not None else (*new_storage(len(specs)), 0)
         self._coef, self._state, self._start, self._stop = coef, state, start, start + len(specs)
+        given: Sequence[SectionSpec | SectionCoefficients] = specs
         self.sections = [  # specs, or coefficients from a cascade's `prepare` with these arguments
             DiscreteSection(spec, dt_s, m, prewarp=_spec(spec).damping < PREWARP_BELOW_DAMPING, storage=(coef, state, start + i))
-            for i, (spec, m) in enumerate(zip(specs, methods))
+            for i, (spec, m) in enumerate(zip(given, methods))
         ]
 
     @property
@@ -428,14 +433,14 @@ class SectionCascade:
         """
         if len(new) != len(self.sections):
             raise ValueError("retune must keep the number of sections")
-        coefs = [c if isinstance(c, SectionCoefficients) else None for c in new]
-        if any(c is None for c in coefs):
-            coefs = self.prepare(new)  # type: ignore[arg-type]
-        if [c.spec for c in coefs] == self.specs:  # type: ignore[union-attr]
+        coefs = [c for c in new if isinstance(c, SectionCoefficients)]
+        if len(coefs) < len(new):
+            # not all coefficients, so (by the signature: one kind or the other) all specs
+            coefs = self.prepare(cast(Sequence[SectionSpec], new))
+        if [c.spec for c in coefs] == self.specs:
             return
         old_in = new_in = self.sections[0].input_derivatives()
         for section, coef in zip(self.sections, coefs):
-            assert coef is not None
             old_spec = section.spec
             section.move_quasi_steady(coef, old_in, new_in)
             old_in = _through(old_spec, old_in)

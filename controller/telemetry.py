@@ -131,7 +131,7 @@ class TelemetryRing:
         else:  # the rows need no initialisation: a reader only looks below the count, by stamp
             self._header[:] = 0
             self._header[1], self._header[2] = capacity, N_FIELDS
-        self._slot_values = [0.0] * (_WIDTH - 1)  # the writer's scratch row: FIELDS, then the last stamp
+        self._slot_values: list[float | None] = [0.0] * (_WIDTH - 1)  # the writer's scratch row: FIELDS, then the last stamp
 
     def release(self) -> None:
         """Let go of the buffer (before a shared-memory segment is closed); the ring is unusable after."""

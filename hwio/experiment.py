@@ -239,7 +239,8 @@ def pareto_front(points: Iterable[TradeOffPoint]) -> list[TradeOffPoint]:
 def trade_off_grid(base: AssistConfig = AssistConfig(), grid: dict[str, tuple[float, ...]] = TRADE_OFF_GRID) -> list[AssistConfig]:
     """Every combination of `grid`'s values applied to `base`."""
     names = list(grid)
-    return [replace(base, **dict(zip(names, values))) for values in itertools.product(*(grid[n] for n in names))]
+    overrides: list[dict[str, Any]] = [dict(zip(names, values)) for values in itertools.product(*(grid[n] for n in names))]
+    return [replace(base, **o) for o in overrides]
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -80,7 +80,7 @@ def crc8_j1850(data: bytes) -> int:
     return crc ^ 0xFF
 
 
-def frame_checksum(arbitration_id: int, data: bytes) -> int:
+def frame_checksum(arbitration_id: int, data: bytes | bytearray) -> int:
     """The checksum byte of a frame: CRC over the ID (2 bytes LE) and data bytes 0…6."""
     return crc8_j1850(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + bytes(data[:CHECKSUM_BYTE]))
 
@@ -202,6 +202,7 @@ class FrameCodec:
             signals = message.decode(data, decode_choices=False, scaling=True)
         except Exception as exc:  # cantools raises several types for malformed payloads
             raise FrameError("decode", f"{message.name}: {exc}") from None
+        assert isinstance(signals, dict)  # decode_containers=False: a container raises, any other a dict
         return DecodedFrame(message.name, dict(signals), int(data[COUNTER_BYTE]) & 0x0F)
 
 

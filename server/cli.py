@@ -127,7 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "emulator":  # everything after is the emulator's own command line
         from hwio.emulator import main as emulator_main
 
-        return int(emulator_main(argv[1:]) or 0)
+        emulator_main(argv[1:])
+        return 0
     parser = build_parser(with_reproduce=bool(argv) and argv[0] == "reproduce")
     args = parser.parse_args(argv)
     if args.command == "serve":

@@ -11,6 +11,7 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -49,19 +50,20 @@ def run(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
 
     f_hz = np.logspace(-2, 2, 400)
-    bode = frequency_response(config, f_hz)
+    # declared dict[str, object]: "f_hz" holds the frequencies, every other key a Bode curve's dict of lists
+    bode = cast(dict[str, Any], frequency_response(config, f_hz))
     with open(out / "fig13_bode.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         keys = ["ideal", "with_mass", "closed_loop", "closed_loop_discrete"]
         writer.writerow(["f_hz"] + [f"{k}_{q}" for k in keys for q in ("mag_db", "phase_deg")])
         for i, f in enumerate(bode["f_hz"]):
-            writer.writerow([f] + [bode[k][q][i] for k in keys for q in ("mag_db", "phase_deg")])  # type: ignore[index]
+            writer.writerow([f] + [bode[k][q][i] for k in keys for q in ("mag_db", "phase_deg")])
     fig, (ax_mag, ax_ph) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
     styles = {"ideal": ("G_R (no mass)", "-"), "with_mass": ("G_H (10 kg)", ":"), "closed_loop": ("closed loop (8)", "--"),
               "closed_loop_discrete": ("closed loop, discrete as run", "-.")}
     for key, (label, ls) in styles.items():
-        ax_mag.semilogx(f_hz, bode[key]["mag_db"], ls, label=label)  # type: ignore[index]
-        ax_ph.semilogx(f_hz, bode[key]["phase_deg"], ls, label=label)  # type: ignore[index]
+        ax_mag.semilogx(f_hz, bode[key]["mag_db"], ls, label=label)
+        ax_ph.semilogx(f_hz, bode[key]["phase_deg"], ls, label=label)
     ax_mag.set_ylabel("gain [dB]")
     ax_ph.set_ylabel("phase [deg]")
     ax_ph.set_xlabel("frequency [Hz]")
@@ -111,9 +113,9 @@ def run(args: argparse.Namespace) -> int:
                 "match_band_1db_10deg_hz": matching_band_hz(cfg),
             })
     with open(out / "stability_sweep.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(sweep_rows[0]))
-        writer.writeheader()
-        writer.writerows(sweep_rows)
+        sweep_writer = csv.DictWriter(fh, fieldnames=list(sweep_rows[0]))
+        sweep_writer.writeheader()
+        sweep_writer.writerows(sweep_rows)
     thresholds = {
         spring: {
             "continuous": highest_stable_omega_c_hz(config.with_spring(spring), discrete=False),

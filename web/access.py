@@ -44,8 +44,9 @@ def gated_viser(check: AccessCheck) -> Iterator[None]:
         kwargs["process_request"] = process_request
         return original_serve(handler, host, port, **kwargs)
 
-    websockets.asyncio.server.serve = serve  # type: ignore[assignment]
+    # a monkeypatch: `serve` is a class in websockets' types, stood in for here by a function
+    websockets.asyncio.server.serve = serve  # type: ignore[misc, assignment]
     try:
         yield
     finally:
-        websockets.asyncio.server.serve = original_serve  # type: ignore[assignment]
+        websockets.asyncio.server.serve = original_serve  # type: ignore[misc]

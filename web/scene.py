@@ -236,7 +236,7 @@ class BikeScene:
         if np.linalg.norm(axis) < 1e-9:
             wxyz = (1.0, 0.0, 0.0, 0.0)
         else:
-            wxyz = quat_axis_angle(tuple(axis), math.acos(float(np.dot(z, d)) / length))  # type: ignore[arg-type]
+            wxyz = quat_axis_angle(tuple(axis), math.acos(float(np.dot(z, d)) / length))
         s.add_cylinder(name, radius=radius_m, height=length, color=colour, position=tuple((pa + pb) / 2), wxyz=wxyz, cast_shadow=SHADOWS, receive_shadow=SHADOWS)
 
     def set_load(self, mass_kg: float | None) -> None:

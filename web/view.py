@@ -98,7 +98,7 @@ def set_chart_data(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) ->
     impl = getattr(chart, "_impl", None)
     queue = getattr(chart, "_queue_update", None)
     if impl is None or queue is None or getattr(impl, "removed", True) or not hasattr(impl, "props"):
-        chart.data = arrays
+        chart.data = arrays  # type: ignore[assignment]  # viser types it float64; it ships any dtype raw
         return
     impl.props.data = arrays
     queue("data", arrays)
@@ -307,12 +307,14 @@ class LiveView:
                 )
             )
             r = self.readouts
-            r["t_s"].value = f"{row['t_s']:.2f}"
-            r["theta_h"].value = _fmt(math.degrees(row["theta_h_rad"]), 2)
-            r["rider"].value = _fmt(row["rider_torque_nm"])
-            r["rider_est"].value = _fmt(row["rider_torque_est_nm"])
-            r["assist"].value = _fmt(row["assist_torque_nm"])
-            r["roll"].value = _fmt(math.degrees(row["roll_rad"]), 2)
+            # ignore[misc]: viser 1.1 defines the `value` setter apart from its getter, which mypy
+            # reads as a read-only property; it is writable (the setter syncs the clients)
+            r["t_s"].value = f"{row['t_s']:.2f}"  # type: ignore[misc]
+            r["theta_h"].value = _fmt(math.degrees(row["theta_h_rad"]), 2)  # type: ignore[misc]
+            r["rider"].value = _fmt(row["rider_torque_nm"])  # type: ignore[misc]
+            r["rider_est"].value = _fmt(row["rider_torque_est_nm"])  # type: ignore[misc]
+            r["assist"].value = _fmt(row["assist_torque_nm"])  # type: ignore[misc]
+            r["roll"].value = _fmt(math.degrees(row["roll_rad"]), 2)  # type: ignore[misc]
         self.last_sample_t_s = row["t_s"]
         self.frames += 1
         return True

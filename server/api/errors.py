@@ -10,6 +10,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
+from starlette.types import Scope
 
 from server.api.responses import api_routes
 from server.errors import Busy, Conflict, Invalid, LoopUnavailable, NotAvailable, Refused, Unstable
@@ -45,7 +46,7 @@ async def _invalid(_: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=422, content={"detail": plain(list(exc.errors()))})
 
 
-def allow_header(app: Any, scope: dict[str, Any]) -> str | None:
+def allow_header(app: Any, scope: Scope) -> str | None:
     """The methods of every route whose path matches `scope`'s, for a 405's `Allow`: Starlette
     lists only those of the first route that matched the path, and FastAPI has a route per method."""
     methods: set[str] = set()

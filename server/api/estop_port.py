@@ -332,9 +332,9 @@ class PortServer:
             presented = token.strip() if scheme.lower() == "bearer" and token.strip() else None
             # the right token first: a client's earlier wrong ones never refuse it (auth.FailedAttempts)
             if not token_matches(self.rules.token, presented):
-                refusal = self.failures.refusal(client.address, token_sent=presented is not None)
-                return _Answer(refusal.status, {"detail": refusal.detail},
-                               [(k.lower(), v) for k, v in refusal.headers().items()] + cors, delay_s=refusal.delay_s)
+                token_refusal = self.failures.refusal(client.address, token_sent=presented is not None)
+                return _Answer(token_refusal.status, {"detail": token_refusal.detail},
+                               [(k.lower(), v) for k, v in token_refusal.headers().items()] + cors, delay_s=token_refusal.delay_s)
         try:
             cause = _cause(bytes(client.body))
         except ValueError as exc:

@@ -59,7 +59,7 @@ def study_row(speed_m_s: float, mass_kg: float, **bicycle_law: float) -> dict[st
     laws' shares removed and roll ratios."""
     unloaded = slalom(0.0, speed_m_s, "off")
     loaded = slalom(mass_kg, speed_m_s, "off")
-    bicycle = slalom(mass_kg, speed_m_s, "bicycle", torque_sensor=False, **bicycle_law)
+    bicycle = slalom(mass_kg, speed_m_s, "bicycle", torque_sensor=False, base=None, **bicycle_law)
     sensor = slalom(mass_kg, speed_m_s, "proportional", proportional_gain=1.0)
     worse_roll = max(unloaded.roll_rms_deg, loaded.roll_rms_deg)
     return {"speed_m_s": speed_m_s, "mass_kg": mass_kg, "unloaded": unloaded, "loaded": loaded, "bicycle": bicycle,

@@ -455,7 +455,7 @@ class LoopClient:
     def pid(self) -> int | None:
         return self._ready.pid if self._ready is not None else None
 
-    def _read_acks(self, conn: Any, process: Any, instance: int) -> None:
+    def _read_acks(self, conn: Any, process: subprocess.Popen[bytes], instance: int) -> None:
         while True:
             try:
                 ack = conn.recv()

@@ -258,7 +258,8 @@ class _Supervision:
         conn, engine, wire = self.conn, self.engine, self.wire
         if wire is not None and wire.open:
             # one select for both channels: a receive on an empty wire costs an exception per tick
-            ready, _, _ = select.select([conn, wire], [], [], 0)
+            channels: list[Connection | estop_wire.LoopEnd] = [conn, wire]
+            ready, _, _ = select.select(channels, [], [], 0)
             if wire in ready:
                 for cause, audit in wire.take():
                     engine.apply(m.Estop(cause))

@@ -83,8 +83,10 @@ def refusal(verdict: GuardVerdict, sample_hz: float, what: str, **context: Any) 
         pole_text = f"margin {point['margin_per_s']:+.3f} 1/s"
     else:
         worst = verdict.robust.worst.as_dict()
-        least = dict(worst["pole"])
-        envelope_point = worst["point"]
+        pole, worst_point = worst["pole"], worst["point"]
+        assert isinstance(pole, dict) and isinstance(worst_point, dict)  # as PointMargin.as_dict builds them
+        least = dict(pole)
+        envelope_point = worst_point
         where = f"on the bike's envelope at {envelope_point}"
         pole_text = f"{least}"
     return Unstable({
