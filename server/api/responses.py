@@ -24,6 +24,7 @@ from fastapi.utils import create_model_field
 from server.api import deps
 from server.api.routers.parameter_sets import get_parameter_store
 from server.api.schemas import RefusedOut
+from server.experiments.registry import MAX_UNFINISHED
 
 REASONS: dict[int, str] = {
     400: "The body could not be parsed (not UTF-8, or not readable as JSON).",
@@ -104,4 +105,9 @@ def document_refusals(app: FastAPI) -> None:
             route.responses[code] = entry
             route.response_fields[code] = create_model_field(
                 name=f"Response_{code}_{route.unique_id}", type_=RefusedOut, mode="serialization")
+
+
+RUN_LIMIT_503 = (f"Refused, nothing started: {MAX_UNFINISHED} runs of this kind are unfinished (queued, running or "
+                 "analysing); retry when one has ended or is cancelled (Retry-After). Also: a service is not running.")
+"""The 503 of a long run's start (server/experiments/registry.py MAX_UNFINISHED)."""
 

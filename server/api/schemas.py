@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from controller.limiter import SAFE_RAMP_MAX_S, TORQUE_LIMIT_CEILING_NM
 from controller.assist import (
@@ -28,15 +28,12 @@ from controller.assist import (
     VELOCITY_FILTER_RANGE_HZ,
 )
 from controller.conditions import TUNING_FIELDS
-from hwio.rider import BALANCE_PROFILES, PROFILES, TORQUE_PROFILES
 from controller.parameter_sets import NAME_PATTERN
 from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN, Q_DAMPING
 from server.api.names import ModeName, QVariantName, SpringName, SpringOrCustom, StandstillModeName
+from server.api.sim_schemas import RiderParamsIn, RiderProfileName, check_profile, knob_fields, knobs_dict, profile_rule
 
 
-
-RiderProfileName = Literal[tuple(sorted({*PROFILES, *TORQUE_PROFILES, *BALANCE_PROFILES}))]  # type: ignore[valid-type]
-"""A simulated rider profile (hwio.rider)."""
 
 
 class _Strict(BaseModel):
@@ -151,28 +148,29 @@ class ConfigPatch(TuningFields):
 class SimPatch(BaseModel):
     """Simulated-bike knobs, forwarded to SimBike.configure() at a tick boundary.
 
-    The common knobs are typed here; any other knob SimBike accepts (e.g. torque_noise_nm,
-    stiction_ratio, ground={...}) may be sent too — SimBike rejects unknown or bad ones (422).
+    Every knob SimBike takes is typed here with its range (server/api/sim_schemas.py): the flat
+    names (torque_noise_nm, speed_m_s, …) or the groups (ground={...}, sensors, rider, toddler);
+    rider_params are the parameters of `rider_profile` (without it: of the profile in force).
     """
 
-    model_config = ConfigDict(extra="allow", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=profile_rule(None))  # type: ignore[misc]
 
-    mass_kg: float = Field(None, ge=0.0, le=40.0, allow_inf_nan=False, description="Front-seat mass, kg.")
-    spring: SpringName = Field(None, description="Spring set fitted to the simulated bike.")
-    spring_stiffness_nm_per_rad: float | None = Field(None, ge=1.0, le=1000.0, allow_inf_nan=False,
-                                                      description="A custom spring's k, N·m/rad (null: the `spring` set's).")
     rider_profile: RiderProfileName = Field(None, description="Simulated rider profile: an aim (hold, alternating_30deg, sine, "
                                             "chirp, step, recorded), an open-loop torque (torque_sine, torque_chirp), or slalom "
                                             "(the rider of the rolling bike: needs speed_m_s > 0).")
-    rider_params: dict[str, Any] = Field(None, description="Keyword parameters of the rider profile.")
-    torque_sensor: bool = Field(None, description="The simulated bike has a rider-torque sensor (default true); false: "
-                                "rider_torque_nm is null in the state and NaN in the telemetry, the samples carry "
-                                "NO_TORQUE_SENSOR (the loop runs on), experiments report the simulation's true rider torque.")
+    rider_params: RiderParamsIn = Field(None, description="Keyword parameters of the rider profile (without rider_profile: "
+                                        "of the profile in force; a new profile without them: its defaults).")
+
+    @model_validator(mode="after")
+    def _params_of_profile(self) -> SimPatch:
+        check_profile(self.rider_profile, self.rider_params)
+        return self
 
     def changes(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in self.model_fields_set}
-        out.update(self.model_extra or {})
-        return out
+        return knobs_dict(self)
+
+
+SimPatch = create_model("SimPatch", __base__=SimPatch, **knob_fields())  # type: ignore[misc]  # every knob, typed
 
 
 class SimOut(BaseModel):

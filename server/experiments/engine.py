@@ -68,7 +68,8 @@ class ExperimentManager:
         self.data_dir = Path(data_dir)
         self.live = LiveRunner(loop, pump, recorder_options=recorder_options, can_channel=can_channel)
         self.batch = PooledRunner(pool) if pool is not None else None
-        self.runs: RunRegistry[ExperimentRun] = RunRegistry(self.data_dir, "", STATUS_FILE, restore=self._restore)
+        self.runs: RunRegistry[ExperimentRun] = RunRegistry(self.data_dir, "", STATUS_FILE, restore=self._restore,
+                                                                what="experiments")
         self._lock = threading.Lock()
         self.lease = lease or LiveLoopLease()
 
@@ -121,9 +122,13 @@ class ExperimentManager:
                                 realtime=realtime, force=force, request=dict(request or {}), seed=seed,
                                 engine="batch" if batch else "live")
             run.resolved = [c.as_dict() for c in conditions] if batch else None
-            if not batch:
-                self.lease.claim("experiment", run)
             self.runs.add(run_id, run)
+            if not batch:
+                try:
+                    self.lease.claim("experiment", run)
+                except Conflict:
+                    self.runs.withdraw(run_id)
+                    raise
             metadata = self._metadata(run)
             target: Callable[[], None]
             if batch:

@@ -27,6 +27,7 @@ running one).
 
 from __future__ import annotations
 
+import builtins
 import json
 import threading
 import time
@@ -39,7 +40,7 @@ import numpy as np
 
 from controller.assist import AssistConfig, AssistMode
 from controller.identification import Estimate, FitResult, Recording, combine, fit_handlebar, fit_motor, fit_spring, motor_to_handlebar_response
-from controller.identification_protocols import SEQUENCE, IdentificationProtocol, default_protocol
+from controller.identification_protocols import SEQUENCE, HandlebarProtocol, IdentificationProtocol, default_protocol
 from controller.limiter import LimiterConfig
 from controller.params import PlantParams
 from controller.telemetry import FIELDS
@@ -97,8 +98,8 @@ def fit(kind: str, rows: np.ndarray, sample_hz: float, k: Estimate | None, proto
         return fit_spring(rec)
     if kind == "motor":
         return fit_motor(rec, k)
-    assert k is not None
-    return fit_handlebar(rec, k, protocol.f1_hz)  # type: ignore[union-attr]
+    assert k is not None and isinstance(protocol, HandlebarProtocol)  # kind "handlebar": its protocol, the spring's k
+    return fit_handlebar(rec, k, protocol.f1_hz)
 
 
 def simulate_test(kind: str, protocol: IdentificationProtocol, sim: Any, config: AssistConfig, limits: LimiterConfig) -> TestRun:
@@ -114,6 +115,7 @@ def simulate_test(kind: str, protocol: IdentificationProtocol, sim: Any, config:
                    segments=(Segment(settle), Segment(ticks, excitation=InjectedTorque(protocol, settle / hz, protocol.limits))))
     out = run(spec)
     stopped = out.safety.get("detail") if out.safety.get("safe_state") else None
+    assert stopped is None or isinstance(stopped, str)  # SafetyState.as_dict's detail is a str
     return TestRun(kind, protocol.as_dict(), out.rows[settle:], stopped)
 
 
@@ -213,7 +215,8 @@ class IdentificationManager:
         self.loop = loop
         self.pump = pump
         self.pool = pool
-        self.runs: RunRegistry[IdentificationRun] = RunRegistry(Path(data_dir) / "identification", ID_PREFIX, STATUS_FILE)
+        self.runs: RunRegistry[IdentificationRun] = RunRegistry(Path(data_dir) / "identification", ID_PREFIX, STATUS_FILE,
+                                                                         what="identification runs")
         self._lock = threading.Lock()
         self.lease = lease or LiveLoopLease()
 
@@ -244,9 +247,13 @@ class IdentificationManager:
                 from hwio.sim import SimBike
 
                 run.truth = SimBike(base_sim).true_parameters()
-            if not batch:
-                self.lease.claim("identification", run)
             self.runs.add(run_id, run)
+            if not batch:
+                try:
+                    self.lease.claim("identification", run)
+                except Conflict:
+                    self.runs.withdraw(run_id)
+                    raise
             config, limits = self.loop.current_configs()
             off = replace(config, mode=AssistMode.OFF)
             target: Callable[[], None] = (lambda: self._run_batch(run, base_sim, off, limits)) if batch else \
@@ -285,7 +292,7 @@ class IdentificationManager:
 
     # --- runners ------------------------------------------------------------------------------
 
-    def _plan(self, kind: str) -> list[str]:
+    def _plan(self, kind: str) -> builtins.list[str]:
         return list(SEQUENCE) if kind == "all" else [kind]
 
     def _model_k(self) -> Estimate:
@@ -419,7 +426,7 @@ class IdentificationManager:
                      for at, n in buffer.losses if at >= start_index)
         return TestRun(kind, protocol.as_dict(), rows.copy(), stopped, lost)
 
-    def _finish(self, run: IdentificationRun, results: list[tuple[TestRun, FitResult | None]]) -> None:
+    def _finish(self, run: IdentificationRun, results: builtins.list[tuple[TestRun, FitResult | None]]) -> None:
         run.tests = [t for t, _ in results]
         run.fits = [f for _, f in results if f is not None]
         stopped = [t for t in run.tests if t.stopped]

@@ -9,6 +9,13 @@ one whose status on disk is not final was being run by a server that stopped, an
 
 The id is checked here, once, against the whole pattern before it names a path: anything else (a
 path, "..", a trailing newline, another kind's id) is unknown — a 404 — for every kind alike.
+
+At most `MAX_UNFINISHED` runs of a kind are unfinished (queued, running or analysing) at once: each
+is a thread of the server and work for the simulation workers, which run every run's jobs in turn
+(an experiment holds its rows in memory until its recording is written, ≈ 50 MB per 600 s
+condition), so a script that started hundreds would make every run wait and the server's memory
+grow. The next start is refused with `Busy` (503, Retry-After), nothing started, until one ends or
+is cancelled.
 """
 
 from __future__ import annotations
@@ -21,8 +28,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Generic, Protocol, TypeVar
 
+from server.errors import Busy
+
 FINAL = ("done", "failed", "cancelled", "interrupted")
 """Statuses after which a run changes no more (its files are complete)."""
+
+MAX_UNFINISHED = 4
+"""Unfinished runs of one kind at most (module docstring); the next start is refused (Busy)."""
 
 
 class Run(Protocol):
@@ -56,11 +68,13 @@ class RunRegistry(Generic[R]):
         restore: what the kind adds to a body read from disk, called with the run's directory, the
             body and whether the registry has just found it interrupted (experiments: the files that
             exist, an interrupted run's cause and the summary its recording kept).
+        what: the kind's runs in a refusal ("experiments").
     """
 
     def __init__(self, root: Path, prefix: str, status_file: str,
-                 restore: Callable[[Path, dict[str, Any], bool], None] | None = None) -> None:
+                 restore: Callable[[Path, dict[str, Any], bool], None] | None = None, what: str = "runs") -> None:
         self.root = Path(root)
+        self.what = what
         self.prefix = prefix
         self.status_file = status_file
         self._restore = restore
@@ -77,8 +91,19 @@ class RunRegistry(Generic[R]):
         return self._id.fullmatch(run_id) is not None
 
     def add(self, run_id: str, run: R) -> None:
+        """Admit a run about to start; Busy (nothing admitted) while MAX_UNFINISHED runs of this kind
+        are unfinished."""
         with self._lock:
+            unfinished = sorted(i for i, r in self._runs.items() if r.status not in FINAL)
+            if len(unfinished) >= MAX_UNFINISHED:
+                raise Busy({"message": f"{len(unfinished)} {self.what} are unfinished, at most {MAX_UNFINISHED} at once: "
+                            "retry when one has ended, or cancel one", "unfinished": unfinished})
             self._runs[run_id] = run
+
+    def withdraw(self, run_id: str) -> None:
+        """Forget a run admitted by `add` that did not start after all (its start was refused)."""
+        with self._lock:
+            self._runs.pop(run_id, None)
 
     def running(self, run_id: str) -> R | None:
         """This server's run of that id (None: not started by this server)."""

@@ -21,6 +21,7 @@ has a heat map of any metric.
 
 from __future__ import annotations
 
+import builtins
 import csv
 import io
 import itertools
@@ -103,7 +104,7 @@ def point_condition(base: ConditionSpec, config: Any, limits: Any, knobs: Mappin
         if kind == "condition" and name == "seed":
             seed = value
         elif kind == "condition":
-            extra = {"settle_s": min(base.settle_s, 0.5 * value)} if name == "duration_s" and isinstance(value, (int, float)) else {}
+            extra: dict[str, Any] = {"settle_s": min(base.settle_s, 0.5 * value)} if name == "duration_s" and isinstance(value, (int, float)) else {}
             try:
                 spec = replace(spec, **{name: value}, **extra)
             except (TypeError, ValueError) as exc:
@@ -213,7 +214,7 @@ class SweepManager:
     def __init__(self, loop: LoopClient, pool: SimPool, data_dir: Path) -> None:
         self.loop = loop
         self.pool = pool
-        self.runs: RunRegistry[Sweep] = RunRegistry(Path(data_dir) / "sweeps", SWEEP_ID_PREFIX, STATUS_FILE)
+        self.runs: RunRegistry[Sweep] = RunRegistry(Path(data_dir) / "sweeps", SWEEP_ID_PREFIX, STATUS_FILE, what="sweeps")
 
     def start(self, base: ConditionSpec, grid: Mapping[str, Sequence[Any]], *, seed: int = 0, record: bool = False,
               force: bool = False) -> Sweep:
@@ -245,7 +246,7 @@ class SweepManager:
     def close(self) -> None:
         self.runs.close(CANCEL_WAIT_S)
 
-    def _run(self, sweep: Sweep, conditions: list[OfflineCondition]) -> None:
+    def _run(self, sweep: Sweep, conditions: builtins.list[OfflineCondition]) -> None:
         """The sweep's thread: the guard once per distinct configuration (in the workers), each point's
         run as soon as its configuration is judged; rows fill in as results arrive."""
         started = time.monotonic()
@@ -290,7 +291,7 @@ class SweepManager:
             except OSError as exc:
                 sweep.status, sweep.error = "failed", f"writing the sweep's files: {exc}"
 
-    def _submit_points(self, sweep: Sweep, conditions: list[OfflineCondition], indices: list[int], verdict: Any,
+    def _submit_points(self, sweep: Sweep, conditions: builtins.list[OfflineCondition], indices: builtins.list[int], verdict: Any,
                        jobs: dict[Future[Any], tuple[str, Any]]) -> set[Future[Any]]:
         """Runs for the points of one judged configuration (refused ones: their rows at once); the new futures."""
         new: set[Future[Any]] = set()

@@ -358,3 +358,70 @@ def test_campaign_example_runs_against_the_live_server(exp_server: LiveServer) -
     assert len(lines) == 3
     assert lines[1].split()[:2] == ["4.0", "done"]
     assert lines[2].split()[:2] == ["25.0", "refused"]  # the guard refuses 25 Hz; the campaign does not force
+
+
+# --- the request schema is the validation (issue 25 item 5) ---------------------------------------
+
+
+def _cancel(live: LiveServer, r: Any) -> dict[str, Any]:
+    assert r.status_code == 202, r.text
+    answer = live.client.post(r.headers["Location"] + "/cancel", headers=live.auth())
+    assert answer.status_code == 200
+    return answer.json()
+
+
+@pytest.mark.parametrize("body", [
+    {"sequence": ["1"], "assist_mode": "dob"},  # was 422: a sequence of one assist-off condition with a law (schema-valid)
+    {"condition": 2.0},  # JSON Schema's integer: was 422 ("not a valid integer" of strict mode)
+    {"condition": "1", "seed": 7.0},  # the same for the seed
+    {"custom": {"mass_kg": 0.0, "assist_mode": "off", "rider_profile": "sine", "rider_params": {"freq_hz": 20.0},
+                "sim": {"ground": {"trail_m": -0.2, "tyre_torsional_stiffness_nm_per_rad": 1e4}, "torque_noise_nm": 5.0,
+                        "encoder_counts_per_rev": 16.0, "transport_delay_samples": 1, "stiffness_nm_per_rad": 1000.0,
+                        "toddler": {"grab_torque_nm": -20.0}, "spring_stiffness_nm_per_rad": None},
+                "duration_s": 0.1}},  # the typed sim knobs at their bounds: accepted
+])
+def test_schema_valid_starts_are_accepted(exp_server: LiveServer, body: dict[str, Any]) -> None:
+    assert _cancel(exp_server, _post(exp_server, body))["status"] in ("cancelled", "done")
+
+
+def test_the_conditions_sim_knobs_and_rider_params_are_typed(exp_server: LiveServer) -> None:
+    """Were free dicts in the schema (any key, any value), refused or mis-run by the engine."""
+    spec = exp_server.client.get("/openapi.json").json()["components"]["schemas"]
+    custom = spec["CustomConditionIn"]
+    sim = spec[custom["properties"]["sim"]["anyOf"][0]["$ref"].rsplit("/", 1)[1]]
+    assert sim["additionalProperties"] is False
+    assert sim["properties"]["torque_noise_nm"]["maximum"] == 5.0
+    assert "mass_kg" not in sim["properties"] and "seed" not in sim["properties"]  # the condition's own fields
+    assert set(custom["properties"]["rider_profile"]["enum"]) >= {"hold", "slalom", "torque_chirp"}
+    variants = custom["allOf"][0]["anyOf"]  # the profile's parameters
+    assert any(v.get("properties", {}).get("rider_profile", {}).get("const") == "sine" for v in variants)
+    for body in ({"custom": {"mass_kg": 1.0, "assist_mode": "off", "sim": {"mass_kg": 20.0}}},  # was: overrode mass_kg
+                 {"custom": {"mass_kg": 1.0, "assist_mode": "off", "sim": {"ground": 5}}},
+                 {"custom": {"mass_kg": 1.0, "assist_mode": "off", "rider_profile": "sine", "rider_params": {"f0_hz": 1.0}}},
+                 {"custom": {"mass_kg": 1.0, "assist_mode": "off", "rider_profile": "recorded", "rider_params": {"path": "x" * 300}}},
+                 {"custom": {"mass_kg": 1.0, "assist_mode": "off", "settle_s": 12.0}},
+                 {"condition": True}, {"condition": "frf", "excitation": {"period_s": 300.0}}):
+        r = _post(exp_server, body)
+        assert r.status_code == 422, (body, r.text)  # the recorded path: was a 500 (OSError: file name too long)
+
+
+def test_a_full_server_answers_503_with_retry_after(exp_server: LiveServer) -> None:
+    """At most registry.MAX_UNFINISHED unfinished experiments: the next start is a documented 503 (nothing started)."""
+    from server.experiments.registry import MAX_UNFINISHED as MAX_ACTIVE
+
+    spec = exp_server.client.get("/openapi.json").json()
+    assert "503" in spec["paths"]["/api/experiments"]["post"]["responses"]
+    long = {"custom": {"mass_kg": 0.0, "assist_mode": "off", "duration_s": 600.0}}
+    started = [_post(exp_server, long) for _ in range(MAX_ACTIVE)]
+    try:
+        assert all(r.status_code == 202 for r in started), [r.text for r in started]
+        before = len(exp_server.client.get("/api/experiments").json())
+        r = _post(exp_server, long)
+        assert r.status_code == 503 and r.headers["Retry-After"] == "1", r.text
+        assert len(r.json()["detail"]["unfinished"]) == MAX_ACTIVE
+        assert len(exp_server.client.get("/api/experiments").json()) == before
+    finally:
+        for r in started:
+            if r.status_code == 202:
+                _cancel(exp_server, r)
+    _cancel(exp_server, _post(exp_server, long))  # a slot again once they ended

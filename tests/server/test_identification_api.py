@@ -162,3 +162,13 @@ def test_one_live_run_at_a_time_whatever_its_kind(server: LiveServer) -> None:
     finally:
         c.post(f"/api/identification/{run_id}/cancel", headers=live.auth())
     assert _final(live, r.headers["Location"])["status"] == "cancelled"
+
+
+def test_an_integral_float_seed_is_accepted_and_starts_are_documented(server: LiveServer) -> None:
+    """Was: {"seed": 6918.0} (an integer for JSON Schema) answered 422 (schemathesis: schema-valid request rejected)."""
+    r = server.client.post("/api/identification", json={"kind": "spring", "seed": 6918.0}, headers=server.auth())
+    assert r.status_code == 202, r.text
+    assert r.json()["kind"] == "spring"
+    assert server.client.post(r.headers["Location"] + "/cancel", headers=server.auth()).status_code == 200
+    responses = server.client.get("/openapi.json").json()["paths"]["/api/identification"]["post"]["responses"]
+    assert {"202", "400", "401", "403", "409", "422", "429", "503"} <= set(responses)

@@ -4,11 +4,14 @@ server finds nothing, within a time budget; and one regression test per kind of 
 405, responses that violated their schema).
 
 The fuzz (`test_schemathesis_finds_nothing`) runs the schemathesis CLI (`-c all`: every phase,
-every check) against this module's server, with the token. Left out of it, and why:
-
-- the starts of long runs — POST /api/experiments, /api/sweeps, /api/identification: each accepted
-  one is a batch run in the worker processes for seconds to minutes; their requests are covered by
-  tests/server/test_experiments.py, test_sweeps.py, test_identification_api.py.
+every check) against this module's server, with the token, on every operation. The starts of long
+runs — POST /api/experiments, /api/sweeps, /api/identification — are fuzzed too: each accepted one
+is a batch run in the worker processes for up to minutes, so the fuzz does what a user who only
+wanted to see a run start does, it cancels it (a hook: every 202 with a Location is followed by
+POST <Location>/cancel, which ends the run at once; the job a worker is in the middle of finishes
+there). The server is the product's: at most `server.experiments.registry.MAX_UNFINISHED` unfinished runs of a kind
+(503 with Retry-After beyond, documented), one simulation worker (so the jobs left by cancelled
+runs keep one core free for the server and schemathesis).
 
 Configured, and why:
 
@@ -16,11 +19,25 @@ Configured, and why:
   design, README "Access"; documented on every write): schemathesis' `ignored_auth` check sends
   many wrong tokens and expects 401/403, so this server's throttle counts none as beyond the free
   ones (tests/server/test_auth.py tests the throttle).
+- POST /api/experiments: the coverage phase sends its negative cases only (every constraint broken:
+  each must be refused); its positive cases come from the fuzzing phase. The coverage phase's
+  positive cases are every boundary value of every field, ≈ 770 accepted or cross-field-refused
+  starts, and each new controller configuration among them is a stability-guard analysis
+  (0.1–2 s): minutes. The same sub-schemas are fuzzed with their positive coverage where they are
+  cheap — the simulated bike's knobs and rider parameters in PATCH /api/sim, the law fields in
+  PATCH /api/config, a condition as a sweep's base (POST /api/sweeps) — and
+  tests/server/test_experiments.py sends schema-valid boundary requests.
+- the stateful phase follows the schema's own links only (none are declared): links inferred
+  from the Location of a started run lead to its downloads, which a run cancelled before its first
+  condition ended does not have (404, documented).
 - a 422 is an accepted answer to a schema-valid request only where the validation goes beyond
   what a schema can say, documented on those routes (`CROSS_FIELD_422`): rules between fields or
   against the state in force (q_lead against the Q variant in force, a parameter_set that exists,
   sample_hz equal to the running rate, the slalom rider's speed) — GET /api/analysis/*,
-  PATCH /api/config, PATCH /api/sim, POST /api/parameter-sets (`from_identification` of a run).
+  PATCH /api/config, PATCH /api/sim, POST /api/parameter-sets (`from_identification` of a run),
+  POST /api/experiments and /api/sweeps (a condition's law against the configuration in force, its
+  simulated bike's knobs between them, a sweep's number of points). POST /api/identification is
+  not among them: its schema is its validation.
 """
 
 from __future__ import annotations
@@ -38,25 +55,56 @@ from server.api.auth import FailedAttempts
 from tests.server.conftest import LiveServer, start_server, test_settings
 
 TOKEN = "contract-test-token-0123456789abcdef"
-FUZZ_BUDGET_S = 60.0
-"""Wall-clock budget of the fuzz on the 2-vCPU machine, s: MAX_EXAMPLES keeps it within (≈ 25 s,
-2026-12-24, ≈ 1 800 requests, most of them the coverage phase's boundary cases)."""
+FUZZ_BUDGET_S = 90.0
+"""Wall-clock budget of the fuzz on the 2-vCPU machine, s: MAX_EXAMPLES and the long-run configuration
+below keep it within (2026-12-24, all 48 operations, ≈ 4 600 requests: 39 s with the machine also
+loaded by other work, load average ≈ 4; the 45 operations before took ≈ 25 s quiet, 72 s at load ≈ 9)."""
 MAX_EXAMPLES = 10
 """Examples per operation in the fuzzing phase (the coverage phase adds its boundary cases)."""
-EXCLUDED = r"^POST /api/(experiments|sweeps|identification)$"
-"""The starts of long runs (module docstring); POST only: their GETs are fuzzed."""
-CROSS_FIELD_422 = r"^/api/(analysis/.*|config|sim|parameter-sets)$"
+LONG_RUNS = r"^/api/(experiments|sweeps|identification)$"
+"""The paths whose POST starts a long run (the hook cancels each one accepted)."""
+CROSS_FIELD_422 = r"^/api/(analysis/.*|config|sim|parameter-sets|experiments|sweeps)$"
+
+HOOKS = f"""
+import re
+
+import httpx
+import schemathesis
+
+LONG_RUNS = re.compile({LONG_RUNS!r})
+TOKEN = {TOKEN!r}
+
+
+@schemathesis.hook
+def after_call(context, case, response):
+    # A started run is cancelled at once (module docstring): the user's POST <Location>/cancel.
+    if case.method.upper() != "POST" or not LONG_RUNS.match(case.path) or response.status_code != 202:
+        return
+    location = response.headers.get("location", [None])[0]
+    assert location, "a 202 without a Location"
+    base = str(response.request.url).split("/api/")[0]
+    answer = httpx.post(base + location + "/cancel", headers={{"Authorization": "Bearer " + TOKEN}}, timeout=60.0)
+    assert answer.status_code == 200, (location, answer.status_code, answer.text)
+    assert answer.json()["status"] in ("cancelled", "done", "failed"), answer.text
+"""
 
 CONFIG = f"""
 [[operations]]
 include-path-regex = "{CROSS_FIELD_422}"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "3xx", "401", "403", "404", "409", "422", "429", "5xx"]
+
+[[operations]]
+include-name = "POST /api/experiments"
+phases.coverage.generation.mode = "negative"
+
+[phases.stateful]
+inference.algorithms = []
 """
 
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[LiveServer]:
-    live, stop = start_server(test_settings(token=TOKEN), tcp_nodelay=True)  # ≈ 1 700 requests: no 40 ms each
+    live, stop = start_server(test_settings(token=TOKEN, sim_workers=1), tcp_nodelay=True)  # ≈ 1 700 requests: no 40 ms each
     live.app.state.failed_tokens = FailedAttempts(free=10**9)  # module docstring: `ignored_auth`
     try:
         yield live
@@ -74,16 +122,19 @@ def _schemathesis() -> list[str]:
 def test_schemathesis_finds_nothing(server: LiveServer, tmp_path: Path) -> None:
     config = tmp_path / "schemathesis.toml"
     config.write_text(CONFIG)
+    (tmp_path / "cancel_started_runs.py").write_text(HOOKS)
     cmd = [*_schemathesis(), "--config-file", str(config), "run", f"{server.url}/openapi.json",
            "-c", "all", "-H", f"Authorization: Bearer {TOKEN}",
-           "--max-examples", str(MAX_EXAMPLES), "--seed", "25", "--exclude-name-regex", EXCLUDED,
+           "--max-examples", str(MAX_EXAMPLES), "--seed", "25",
            "--workers", "1",  # CPython 3.11's ast.parse is not thread-safe: hypothesis' lambda descriptions race
            "--suppress-health-check", "filter_too_much",  # GET /api/captures/{name:path}: few names are paths
            "--continue-on-failure", "--no-color", "--report-dir", str(tmp_path / "report")]
-    # Bounded by MAX_EXAMPLES (≈ 25 s of FUZZ_BUDGET_S on the 2-vCPU machine); no timing is asserted
+    # Bounded by MAX_EXAMPLES and CONFIG (≈ 40 s of FUZZ_BUDGET_S on the 2-vCPU machine); no timing is asserted
     # (README "Tests"), the timeout only stops a hung run.
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=4 * FUZZ_BUDGET_S,
-                            env={**os.environ, "SCHEMATHESIS_TELEMETRY": "false"}, cwd=tmp_path)
+                            env={**os.environ, "SCHEMATHESIS_TELEMETRY": "false", "SCHEMATHESIS_HOOKS": "cancel_started_runs",
+                                 "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])},
+                            cwd=tmp_path)
     assert result.returncode == 0, f"schemathesis found failures:\n{result.stdout[-20000:]}\n{result.stderr[-2000:]}"
 
 
@@ -197,6 +248,72 @@ def test_a_subnormal_frequency_is_refused(server: LiveServer) -> None:
     """Was: f_min_hz=5e-324 (allowed by gt=0) divided by zero: 500."""
     answer = server.client.get("/api/analysis/frequency-response", params={"f_min_hz": 5e-324})
     assert answer.status_code == 422
+
+
+def test_the_sim_knob_table_is_the_simulated_bikes() -> None:
+    """The typed knobs (server/api/sim_schemas.py) are every knob hwio.sim takes, each bound as its
+    dataclass checks it: the bound is accepted, just beyond it refused (drift between the two fails here)."""
+    import math
+
+    from hwio.sim import KNOB_NAMES, SimConfig, apply_knobs
+    from server.api.sim_schemas import KNOBS
+
+    assert set(KNOBS) == set(KNOB_NAMES) - {"rider_profile", "rider_params"}
+    base = SimConfig()
+    for name, knob in KNOBS.items():
+        for bound, side in ((knob.low, -1.0), (knob.high, 1.0)):
+            if bound is None:
+                continue
+            step = 1 if knob.kind == "int" else max(1e-9, abs(bound) * 1e-9)
+            inside, outside = (bound, bound + side * step) if not (side < 0 and knob.low_open) else (bound + step, bound)
+            if knob.kind == "int":
+                inside, outside = int(inside), int(outside)
+            apply_knobs(base, {name: inside})  # accepted
+            if math.isfinite(outside) and name != "seed":  # any int seeds the noise (mod 2⁶⁴): the schema keeps 0…2⁶⁴−1
+                with pytest.raises(ValueError):
+                    apply_knobs(base, {name: outside})
+
+
+def test_the_rider_parameter_table_is_the_profiles() -> None:
+    """Each profile's parameters and ranges (sim_schemas.RIDER_PARAMS) are what hwio.rider's factories take."""
+    import inspect
+
+    from hwio.rider import BALANCE_PROFILES, PROFILES, TORQUE_PROFILES, make_profile
+    from server.api.sim_schemas import RIDER_PARAMS
+
+    factories = {**PROFILES, **TORQUE_PROFILES}
+    assert set(RIDER_PARAMS) == set(factories) | set(BALANCE_PROFILES)
+    for profile, params in RIDER_PARAMS.items():
+        target = factories.get(profile) or BALANCE_PROFILES[profile]
+        assert set(params) == set(inspect.signature(target).parameters), profile
+        if profile in ("recorded", "slalom", "torque_chirp"):
+            continue  # a file; rules between the parameters (ChirpIn's and the slalom tests cover them)
+        for name, knob in params.items():
+            for bound, side in ((knob.low, -1.0), (knob.high, 1.0)):
+                make_profile(profile, {name: bound})
+                with pytest.raises(ValueError):
+                    make_profile(profile, {name: bound + side * 1e-6})
+
+
+def test_patch_sim_knobs_are_typed(server: LiveServer, spec: dict) -> None:
+    """Was: any other knob allowed by the schema (extra="allow"), then refused or a 500 (`"ground": 5`)."""
+    schema = spec["components"]["schemas"]["SimPatch"]
+    assert schema["additionalProperties"] is False
+    assert schema["properties"]["speed_m_s"]["maximum"] == 15.0
+    assert "ground" in schema["properties"] and "sample_hz" not in schema["properties"]
+    for bad in ({"ground": 5}, {"warp_drive": 1}, {"transport_delay_samples": True}, {"rider_profile": "sine", "rider_params": {"f0_hz": 1.0}}):
+        answer = server.client.patch("/api/sim", json=bad, headers=server.auth())
+        assert answer.status_code == 422, (bad, answer.text)
+    before = server.client.get("/api/sim").json()
+    try:
+        answer = server.client.patch("/api/sim", json={"torque_noise_nm": 0.03, "sensors": {"encoder_counts_per_rev": 20000.0},
+                                                       "ground": {"trail_m": 0.05}}, headers=server.auth())
+        assert answer.status_code == 200, answer.text
+        assert answer.json()["sensors"]["torque_noise_nm"] == 0.03 and answer.json()["sensors"]["encoder_counts_per_rev"] == 20000
+        assert answer.json()["ground"]["trail_m"] == 0.05
+    finally:
+        server.client.patch("/api/sim", json={"sensors": before["sensors"] | {"seed": before["sensors"]["seed"]},
+                                              "ground": before["ground"]}, headers=server.auth())
 
 
 if __name__ == "__main__":  # pragma: no cover - `python tests/server/test_openapi_contract.py` runs the fuzz alone

@@ -198,3 +198,25 @@ def test_a_real_server_restarted_on_a_data_dir_serves_interrupted_runs_and_404s_
                 assert live.client.get(f"{kind.route}/{bad}").status_code == 404, (kind.name, bad)
     finally:
         stop()
+
+
+def test_at_most_max_unfinished_runs_of_a_kind_and_a_refused_one_is_not_admitted(tmp_path: Path) -> None:
+    """The run limit: MAX_UNFINISHED unfinished runs admitted, the next refused with Busy (503) naming
+    them, nothing admitted; a run that ended or was withdrawn frees its place."""
+    from server.errors import Busy
+    from server.experiments.registry import MAX_UNFINISHED
+
+    registry: RunRegistry[Any] = RunRegistry(tmp_path, "sweep-", "sweep.json", what="sweeps")
+    runs = [SimpleNamespace(status="running", cancel=None, thread=None) for _ in range(MAX_UNFINISHED + 1)]
+    ids = [f"sweep-20261224-0600{i:02d}-abcdef" for i in range(len(runs))]
+    for run_id, run in zip(ids[:-1], runs[:-1]):
+        registry.add(run_id, run)
+    with pytest.raises(Busy) as refused:
+        registry.add(ids[-1], runs[-1])
+    assert refused.value.detail["unfinished"] == sorted(ids[:-1]) and "sweeps" in refused.value.detail["message"]
+    assert registry.running(ids[-1]) is None
+    runs[0].status = "done"
+    registry.add(ids[-1], runs[-1])
+    registry.withdraw(ids[-1])
+    assert registry.running(ids[-1]) is None
+    registry.add(ids[-1], runs[-1])  # the withdrawn place is free again

@@ -142,3 +142,18 @@ def test_cancel_keeps_the_rows_so_far_and_downloads_wait_for_the_end(server: Liv
     # the workers are free again: a new sweep runs to the end
     again = _post(live, {"base": {"condition": "1", "duration_s": 1.0}, "grid": {"seed": [0, 1]}})
     assert _final(live, again.headers["Location"])["status"] == "done"
+
+
+def test_the_grid_is_typed_knob_by_knob(server: LiveServer) -> None:
+    """Was: any knob name of the pattern with any of float/int/str/bool values in the schema
+    (e.g. estimate_load: ["yes"] schema-valid, refused by the engine); now each knob's values
+    have its type and range, and an integral float is an integer (seed 3.0 was refused)."""
+    spec = server.client.get("/openapi.json").json()["components"]["schemas"]["SweepIn"]["properties"]["grid"]
+    assert spec["additionalProperties"] is False
+    assert spec["properties"]["estimate_load"]["items"]["type"] == "boolean"
+    assert spec["properties"]["omega_c_hz"]["items"]["minimum"] == 0.5
+    assert spec["properties"]["rider_params.cones"]["items"]["type"] == "integer"
+    assert _post(server, {"base": {"condition": "3"}, "grid": {"estimate_load": ["yes"]}}).status_code == 422
+    r = _post(server, {"base": {"condition": "1", "duration_s": 0.5}, "grid": {"seed": [3.0]}, "seed": 2.0})
+    assert r.status_code == 202, r.text
+    assert _final(server, r.headers["Location"])["status"] == "done"

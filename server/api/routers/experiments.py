@@ -14,6 +14,8 @@ from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import FileResponse
 
 from server.api.deps import ExperimentsDep, WriteAuth
+from server.api.responses import RUN_LIMIT_503, refusals
+from server.experiments.registry import MAX_UNFINISHED
 from server.experiments.engine import ExperimentManager
 from server.experiments.runs import FINAL, FRF_FILE, PNG_FILE
 from server.api.experiment_schemas import ExperimentBrief, ExperimentFrfOut, ExperimentIn, ExperimentOut
@@ -43,16 +45,27 @@ def _known(manager: ExperimentManager, run_id: str) -> dict[str, Any]:
     "live loop (one at a time: 409 while another runs or while the loop is in the safe state) and the "
     "configuration and sim knobs in force before are restored afterwards. Each condition's controller "
     "configuration goes through the stability guard of PATCH /api/config (409 naming the least-stable pole "
-    'unless "force": true). The response\'s Location is the run\'s status URL.',
-    responses={401: {"model": RefusedOut}, 409: {"model": RefusedOut}, 422: {"model": RefusedOut}},
+    'unless "force": true). The response\'s Location is the run\'s status URL. At most '
+    f"{MAX_UNFINISHED} experiments unfinished at once (503 with Retry-After beyond).",
+    responses=refusals(
+        409, 422, 503,
+        c409="Valid, but not now: a live run (\"realtime\": true, or the real bike) while another live run goes or the loop "
+        "is in the safe state; or a condition's controller configuration the stability guard refuses (the body names "
+        "the least-stable pole; \"force\": true runs it). Nothing started.",
+        c422="Invalid, also where the schema cannot say it (nothing started): a condition's law against the "
+        "configuration in force (q_lead at most a1 + a2 of the Q variant, velocity_filter_hz below 0.45 × sample_hz, the "
+        "hand-over hysteresis below its speed, …); its simulated bike's knobs between them (the slalom rider needs "
+        "speed_m_s > 0, the clamp handlebar_held speed_m_s = 0, rider_params within a profile's rules, a recorded "
+        "profile's file that exists); an \"frf\" condition on a bike without simulation.",
+        c503=RUN_LIMIT_503),
 )
 def start_experiment(body: ExperimentIn, manager: ExperimentsDep, response: Response) -> dict[str, Any]:
     try:
         specs = body.specs()
     except ValueError as exc:
         raise Invalid(str(exc)) from None
-    run = manager.start(specs, kind=body.kind, realtime=body.realtime, force=body.force,
-                        request=body.model_dump(exclude_none=True), seed=body.seed)
+    run = manager.start(
+        specs, kind=body.kind, realtime=body.realtime, force=body.force, request=body.model_dump(exclude_none=True), seed=body.seed)
     response.headers["Location"] = f"/api/experiments/{run.run_id}"
     return run.status_dict()
 

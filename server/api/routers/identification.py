@@ -13,7 +13,9 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.api.deps import IdentificationDep, WriteAuth
-from server.api.responses import refusals
+from server.api.experiment_schemas import SeedIn
+from server.api.responses import RUN_LIMIT_503, refusals
+from server.experiments.registry import MAX_UNFINISHED
 from server.api.schemas import RefusedOut
 from server.experiments.identification import FILES, IdentificationManager
 from server.experiments.runs import FINAL
@@ -30,7 +32,7 @@ class IdentificationIn(BaseModel):
     mass_kg: float | None = Field(None, ge=0.0, le=40.0, allow_inf_nan=False,
                                   description="Front-seat mass of the handlebar test, kg (sim: applied to the simulated bike; "
                                   "real bike: what the operator loaded, recorded as a label). Default: the sim's current mass.")
-    seed: int = Field(0, ge=0, le=2**32 - 1, description="Sensor-noise seed (simulated bike).")
+    seed: SeedIn = Field(0, description="Sensor-noise seed (simulated bike; an integral float such as 7.0 too).")
     realtime: bool = Field(False, description="Sim: run on the live loop in real time instead of the batch engine. The real bike always runs live.")
 
 
@@ -60,8 +62,12 @@ def _known(manager: IdentificationManager, run_id: str) -> dict[str, Any]:
              "test's state, run by the batch engine in the worker processes. Real bike: on the live loop; put the bike "
              "in the state each protocol's `instructions` say first (clamp the bar for spring and motor; wheel lifted, "
              "hands off for the handlebar test). The loop ends a test in the safe state if the spring twists or the "
-             "bar moves beyond the protocol's limits. 409 while the live loop is busy or in the safe state.",
-             responses={401: {"model": RefusedOut}, 409: {"model": RefusedOut}, 422: {"model": RefusedOut}})
+             "bar moves beyond the protocol's limits. 409 while the live loop is busy or in the safe state. At most "
+             f"{MAX_UNFINISHED} identification runs unfinished at once (503 with Retry-After beyond).",
+             responses=refusals(409, 422, 503,
+                                c409="Valid, but not now: a live run (\"realtime\": true, or the real bike) while another "
+                                "live run goes (an experiment or an identification) or the loop is in the safe state. Nothing started.",
+                                c503=RUN_LIMIT_503))
 def start_identification(body: IdentificationIn, manager: IdentificationDep, response: Response) -> dict[str, Any]:
     run = manager.start(body.kind, mass_kg=body.mass_kg, seed=body.seed, realtime=body.realtime)
     response.headers["Location"] = f"/api/identification/{run.run_id}"

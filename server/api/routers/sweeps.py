@@ -11,12 +11,14 @@ from typing import Annotated, Any
 from fastapi import APIRouter, HTTPException, Query, Response
 
 from server.api.deps import SweepsDep, WriteAuth
+from server.api.responses import RUN_LIMIT_503, refusals
+from server.experiments.registry import MAX_UNFINISHED
 from server.api.schemas import RefusedOut
 from server.api.sweep_schemas import MetricName, SweepIn, SweepOut
 from server.errors import Invalid
 from server.experiments.runs import FINAL
 from server.experiments.sweep_plots import heatmap_png
-from server.experiments.sweeps import SweepManager, table_csv
+from server.experiments.sweeps import MAX_POINTS, SweepManager, table_csv
 
 router = APIRouter(prefix="/api/sweeps", tags=["sweeps"])
 
@@ -41,14 +43,23 @@ def _ended(manager: SweepManager, sweep_id: str) -> dict[str, Any]:
              description="Each point is a batch run (a fresh simulated bike, the running controller configuration "
              "overlaid with the condition's law and the point's knobs, the seed's noise) in the worker processes, "
              "beside the live demo. Points the stability guard refuses are rows with stable: false and no run "
-             "(unless force). Bad knobs or values: 422, nothing started. Location: the sweep's status URL.",
-             responses={401: {"model": RefusedOut}, 422: {"model": RefusedOut}})
+             "(unless force). Bad knobs or values: 422, nothing started. Location: the sweep's status URL. At most "
+             f"{MAX_UNFINISHED} sweeps unfinished at once (503 with Retry-After beyond).",
+             responses=refusals(
+                 422, 503,
+                 c422="Invalid, also where the schema cannot say it (nothing started): more than "
+                 f"{MAX_POINTS} points; a point's law against the configuration in force or between its fields (q_lead "
+                 "at most a1 + a2 of the Q variant, the hand-over hysteresis below its speed, …); a point's simulated "
+                 "bike (the slalom rider needs speed_m_s > 0, rider_params.<name> a parameter of the base's rider "
+                 "profile, …); the base condition's own rules (as POST /api/experiments).",
+                 c503=RUN_LIMIT_503))
 def start_sweep(body: SweepIn, manager: SweepsDep, response: Response) -> dict[str, Any]:
     try:
         specs = body.base.specs()
     except ValueError as exc:
         raise Invalid(str(exc)) from None
-    sweep = manager.start(specs[0], body.grid, seed=body.seed, record=body.record, force=body.force)
+    sweep = manager.start(
+        specs[0], body.grid, seed=body.seed, record=body.record, force=body.force)
     response.headers["Location"] = f"/api/sweeps/{sweep.sweep_id}"
     return sweep.status_dict()
 
