@@ -32,17 +32,39 @@ Errors. A send or receive error, an error frame or a bus in the ERROR (bus-off) 
 BUS_ERROR on the next sample and count in `counters`; nothing raises out of `read()` or
 `write()`. Only the constructor raises: ValueError for bad options, ConnectionError when
 the bus cannot be opened.
+
+A lost bus is reopened. A python-can bus whose connection went away does not come back by
+itself: socketcand's client keeps its dead TCP socket (every send "Broken pipe", every receive
+empty), a socketcan socket bound to a USB adapter that was unplugged stays bound to an interface
+that no longer exists, a PCAN handle of a replugged adapter stays stale. So `reopen_after_errors`
+sends or receives in a row that raise (none succeeding in between: a transmit queue full once is
+not a lost bus) make the bus *lost*: from then on every sample is BUS_ERROR ("CAN bus lost: …",
+the loop stays in the safe state: no assist on a broken bus), `write()` sends nothing (the drive's
+own command timeout zeroes the motor), `read()` waits `rx_wait_s` as in a sensor gap, and a
+background thread shuts the old bus down and tries to open a new one every `reopen_interval_s`
+until one opens. Off the tick thread because an attempt may block: python-can's socketcand client
+retries a refused TCP connect for 10 s in a busy loop and waits without a timeout for the server's
+greeting, so an attempt there first probes the server (connect, its "< hi >" within
+`PROBE_TIMEOUT_S`, close) and opens only when it answered. The new bus is taken over at the next
+`read()` with everything received before cleared (alive-counter checks too): the samples say "CAN
+bus reopened" and are STALE until fresh frames arrive. The safe state stays latched: leaving it is
+the operator's `POST /api/reset`. A bus passed in (`bus=`) is not ours to reopen: its failures stay
+plain bus errors. Counted in `counters.extra`: `bus_lost`, `reopen_attempts`, `reopen_failures`,
+`reopens`.
 """
 
 from __future__ import annotations
 
 import math
+import socket
+import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import can
 
-from controller.sample import Health, SensorSample
+from controller.sample import UNUSABLE, Health, SensorSample
 from hwio.base import BackendCapabilities, BackendCounters, BikeIO
 from hwio.frames import (
     DRIVE_FAULT_SIGNALS,
@@ -64,6 +86,10 @@ FAST_FRAMES = (ENCODERS, RIDER_TORQUE)
 SLOW_FRAMES = (IMU, DRIVE_STATUS)
 OPTIONAL_FRAMES = (WHEEL_SPEED,)
 """Frames whose loss only makes their value absent (None), never the sample stale or unusable."""
+PROBE_TIMEOUT_S = 0.5
+"""Longest wait for a socketcand server's TCP port to answer before a reopen attempt, s."""
+CLOSE_JOIN_S = 2.0
+"""How long `close()` waits for the reopen thread to finish its attempt, s."""
 
 
 class CanBike(BikeIO):
@@ -83,7 +109,9 @@ class CanBike(BikeIO):
         imu: False when the bike has no IMU (roll None).
         wheel_speed: False when the bike has no wheel-speed sensor (speed None, nothing counted).
         clock: monotonic time source, s (tests inject a fake one).
-        bus: an already open bus to use instead of opening one (not shut down by close()).
+        bus: an already open bus to use instead of opening one (not shut down by close(), never reopened).
+        reopen_after_errors: sends/receives raising in a row that make the bus lost (reopened).
+        reopen_interval_s: time between two reopen attempts of a lost bus, s; None: never reopened.
         **bus_options: passed to `can.Bus` (host, port, receive_own_messages, …).
     """
 
@@ -107,11 +135,17 @@ class CanBike(BikeIO):
         clock: Callable[[], float] = time.monotonic,
         bus: can.BusABC | None = None,
         frame_tap: Callable[[can.Message, bool], None] | None = None,
+        reopen_after_errors: int = 3,
+        reopen_interval_s: float | None = 0.5,
         **bus_options: Any,
     ) -> None:
         for name, value in (("stale_after_s", stale_after_s), ("slow_stale_after_s", slow_stale_after_s), ("rx_wait_s", rx_wait_s)):
             if not (math.isfinite(value) and 0.0 <= value <= 60.0):
                 raise ValueError(f"{name} must be within 0…60 s, got {value!r}")
+        if not (isinstance(reopen_after_errors, int) and reopen_after_errors >= 1):
+            raise ValueError(f"reopen_after_errors must be an integer ≥ 1, got {reopen_after_errors!r}")
+        if reopen_interval_s is not None and not (math.isfinite(reopen_interval_s) and 0.01 <= reopen_interval_s <= 60.0):
+            raise ValueError(f"reopen_interval_s must be within 0.01…60 s or None, got {reopen_interval_s!r}")
         if not (isinstance(encoder_counts_per_rev, int) and encoder_counts_per_rev >= 16):
             raise ValueError(f"encoder_counts_per_rev must be an integer ≥ 16, got {encoder_counts_per_rev!r}")
         self._codec = FrameCodec()
@@ -138,18 +172,37 @@ class CanBike(BikeIO):
                 "nonfinite_commands": 0,
                 "wheel_speed_stale": 0,
                 "wheel_speed_faults": 0,
+                "bus_lost": 0,
+                "reopen_attempts": 0,
+                "reopen_failures": 0,
+                "reopens": 0,
             }
         )
-        self._checks = {name: AliveCounterCheck(counter_max_delta) for name in (*FAST_FRAMES, *SLOW_FRAMES, *OPTIONAL_FRAMES)}
+        self._counter_max_delta = counter_max_delta
+        self._checks: dict[str, AliveCounterCheck] = {}
         self._latest: dict[str, dict[str, Any]] = {}
         self._received_at: dict[str, float] = {}
+        self._forget_frames()  # the checks
         self._cycle_seen = False
         self._pending_bus_error = ""
         self._closed = False
         self._owns_bus = bus is None
+        self._bus_args: dict[str, Any] = dict(interface=interface, channel=channel, bitrate=bitrate, **bus_options)
+        self._reopen_after_errors = reopen_after_errors
+        self._reopen_interval_s = reopen_interval_s
+        self._errors_in_a_row = 0
+        self._lost = ""
+        """Why the bus is lost ("" while it works); set and cleared by the tick thread only."""
+        self._reopen_error = ""
+        self._reopened_note = ""
+        self._reopened = threading.Event()
+        self._stop_reopening = threading.Event()
+        self._handover = threading.Lock()
+        self._new_bus: can.BusABC | None = None
+        self._reopener: threading.Thread | None = None
         if bus is None:
             try:
-                bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate, **bus_options)
+                bus = can.Bus(**self._bus_args)
             except (can.CanError, OSError, ImportError, TimeoutError) as exc:
                 raise ConnectionError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
         self._bus: can.BusABC = bus
@@ -165,7 +218,10 @@ class CanBike(BikeIO):
     def read(self) -> SensorSample:
         self._cycle_seen = False
         self.cycles_last_read = 0
-        if not self._closed:
+        # the loop's pace while there is no bus: rx_wait_s, as in a sensor gap, or less if it comes back
+        if self._lost and not self._closed and self._reopened.wait(self._rx_wait_s):
+            self._take_reopened_bus()
+        if not self._closed and not self._lost:
             self._drain(wait_s=0.0)
             if not self._cycle_seen and self._rx_wait_s > 0.0:
                 deadline = self._clock() + self._rx_wait_s
@@ -177,7 +233,7 @@ class CanBike(BikeIO):
         return self._sample()
 
     def write(self, motor_torque_nm: float) -> None:
-        if self._closed:
+        if self._closed or self._lost:
             return
         if not math.isfinite(motor_torque_nm):
             self._counters.extra["nonfinite_commands"] += 1
@@ -189,16 +245,23 @@ class CanBike(BikeIO):
         self._send_command(float(motor_torque_nm), enable=True)
 
     def close(self) -> None:
-        """Command zero torque (drive disabled), then release the bus. Idempotent."""
+        """Command zero torque (drive disabled), then release the bus (a lost bus: stop reopening it,
+        waiting up to CLOSE_JOIN_S for an attempt under way). Idempotent."""
         if self._closed:
             return
-        self._send_command(0.0, enable=False)
+        if not self._lost:
+            self._send_command(0.0, enable=False)
         self._closed = True
-        if self._owns_bus:
-            try:
-                self._bus.shutdown()
-            except Exception:  # a bus that is already gone cannot be shut down twice
-                pass
+        if self._lost:
+            self._stop_reopening.set()
+            if self._reopener is not None:
+                self._reopener.join(CLOSE_JOIN_S)
+            with self._handover:
+                new_bus, self._new_bus = self._new_bus, None
+            if new_bus is not None:
+                _shut_down(new_bus)
+        elif self._owns_bus:
+            _shut_down(self._bus)
 
     # --- receiving -----------------------------------------------------------------------
 
@@ -208,12 +271,13 @@ class CanBike(BikeIO):
         while True:
             try:
                 msg = self._bus.recv(timeout=timeout)
-            except Exception as exc:  # adapter gone, bus shut down, socket error …
+            except Exception as exc:  # noqa: BLE001 - adapter gone, bus shut down, socket error …
                 self._counters.extra["recv_errors"] += 1
-                self._bus_error(f"receive failed: {exc}")
+                self._failed(f"receive failed: {exc}")
                 return
             if msg is None:
                 return
+            self._errors_in_a_row = 0
             self._handle(msg)
             timeout = 0.0
 
@@ -265,6 +329,79 @@ class CanBike(BikeIO):
     def _bus_error(self, detail: str) -> None:
         self._counters.bus_errors += 1
         self._pending_bus_error = detail
+
+    def _forget_frames(self) -> None:
+        """Nothing received yet: no latest values, fresh alive-counter checks (a new bus, a restarted sender)."""
+        self._checks = {name: AliveCounterCheck(self._counter_max_delta) for name in (*FAST_FRAMES, *SLOW_FRAMES, *OPTIONAL_FRAMES)}
+        self._latest.clear()
+        self._received_at.clear()
+
+    # --- a lost bus ----------------------------------------------------------------------
+
+    def _failed(self, detail: str) -> None:
+        """A send or receive raised: a bus error; the bus is lost after reopen_after_errors in a row (when it is
+        ours to reopen)."""
+        self._bus_error(detail)
+        self._errors_in_a_row += 1
+        interval = self._reopen_interval_s
+        if self._errors_in_a_row >= self._reopen_after_errors and not self._lost and self._owns_bus and interval is not None:
+            self._lose_bus(detail, interval)
+
+    def _lose_bus(self, detail: str, interval_s: float) -> None:
+        """Stop using the bus and hand it to the reopen thread, which shuts it down and opens a new one."""
+        self._lost = detail
+        self._reopen_error = ""
+        self._counters.extra["bus_lost"] += 1
+        self._reopened.clear()
+        self._reopener = threading.Thread(target=self._reopen, args=(self._bus, interval_s), name="can-reopen", daemon=True)
+        self._reopener.start()
+
+    def _reopen(self, old: can.BusABC, interval_s: float) -> None:
+        """The reopen thread: shut the lost bus down, then try to open a new one every interval_s (the
+        first after one interval too: a bus that has just failed is not back at once)."""
+        _shut_down(old)
+        while not self._stop_reopening.wait(interval_s):
+            self._counters.extra["reopen_attempts"] += 1
+            try:
+                self._probe()
+                bus = can.Bus(**self._bus_args)
+            except Exception as exc:  # noqa: BLE001 - can.CanError, OSError, TimeoutError, an interface's own …
+                self._counters.extra["reopen_failures"] += 1
+                self._reopen_error = f"attempt {self._counters.extra['reopen_attempts']} failed: {exc}"
+                continue
+            with self._handover:
+                if self._stop_reopening.is_set():  # closed meanwhile: nobody will take it over
+                    _shut_down(bus)
+                else:
+                    self._new_bus = bus
+                    self._reopened.set()
+            return
+
+    def _probe(self) -> None:
+        """socketcand only: connect to the server, wait for its greeting and close; OSError when it does not
+        greet within PROBE_TIMEOUT_S. python-can's client would spin for 10 s on a refused connect, and wait
+        for ever for the greeting of a server that accepts but does not serve (a one-client server still
+        serving the connection that was lost)."""
+        if self._bus_args["interface"] != "socketcand":
+            return
+        with socket.create_connection((self._bus_args["host"], int(self._bus_args["port"])), timeout=PROBE_TIMEOUT_S) as probe:
+            greeting = probe.recv(16)
+        if not greeting.startswith(b"< hi >"):
+            raise ConnectionError(f"socketcand server did not greet: {greeting!r}")
+
+    def _take_reopened_bus(self) -> None:
+        """On the tick thread: use the bus the reopen thread opened, with nothing of the old one's frames."""
+        with self._handover:
+            bus, self._new_bus = self._new_bus, None
+        self._reopened.clear()
+        assert bus is not None  # set before _reopened, both under the handover lock
+        self._bus = bus
+        self._forget_frames()
+        self._pending_bus_error = ""
+        self._errors_in_a_row = 0
+        self._counters.extra["reopens"] += 1
+        self._reopened_note = f"CAN bus reopened (lost: {self._lost}; attempt {self._counters.extra['reopen_attempts']})"
+        self._lost = ""
 
     # --- the sample ----------------------------------------------------------------------
 
@@ -320,7 +457,13 @@ class CanBike(BikeIO):
                 health |= Health.HW_FAULT
                 details.append("drive fault: " + ", ".join(faults))
 
-        if self._pending_bus_error:
+        if self._reopened_note:  # until a sample is usable again
+            details.insert(0, self._reopened_note)
+        if self._lost:
+            health |= Health.BUS_ERROR
+            details.append(f"CAN bus lost: {self._lost}; reopening" + (f" ({self._reopen_error})" if self._reopen_error else ""))
+            self._pending_bus_error = ""
+        elif self._pending_bus_error:
             health |= Health.BUS_ERROR
             details.append(self._pending_bus_error)
             self._pending_bus_error = ""
@@ -333,6 +476,8 @@ class CanBike(BikeIO):
             health |= Health.IMPLAUSIBLE
             details.append(f"handlebar angle {theta_h:.3f} rad out of range")
 
+        if not health & UNUSABLE:
+            self._reopened_note = ""
         age = max(ages[name] for name in fast)
         received_encoders = self._received_at.get(ENCODERS)
         return SensorSample(
@@ -366,7 +511,7 @@ class CanBike(BikeIO):
     def _bus_state_is_error(self) -> bool:
         try:
             return self._bus.state == can.BusState.ERROR
-        except Exception:  # interfaces without state reporting
+        except Exception:  # noqa: BLE001 - interfaces without state reporting
             return False
 
     # --- sending -------------------------------------------------------------------------
@@ -375,11 +520,20 @@ class CanBike(BikeIO):
         msg = self._codec.encode(MOTOR_TORQUE_CMD, {"TorqueCmd": round(torque_nm, 3), "Enable": int(enable)})
         try:
             self._bus.send(msg, timeout=0.001)
-        except Exception as exc:  # can.CanError, OSError, a closed bus …
+        except Exception as exc:  # noqa: BLE001 - can.CanError, OSError, a closed bus …
             self._counters.extra["send_errors"] += 1
-            self._bus_error(f"send failed: {exc}")
+            self._failed(f"send failed: {exc}")
             return
+        self._errors_in_a_row = 0
         self._counters.frames_tx += 1
         if self._frame_tap is not None:
             msg.timestamp = time.time()
             self._frame_tap(msg, True)
+
+
+def _shut_down(bus: can.BusABC) -> None:
+    """Release a bus; one that is already gone may raise, and is released as far as it can be."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - a bus that is already gone cannot be shut down twice
+        pass
