@@ -2,7 +2,7 @@
 PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
 
-.PHONY: setup setup-python setup-browser demo test reproduce bench
+.PHONY: setup setup-python setup-browser demo lint test test-fast reproduce bench
 
 setup: setup-python setup-browser
 
@@ -21,9 +21,19 @@ setup-browser:
 demo: setup-python
 	POWERSTEER_ASSIST_MODE=bicycle powersteer serve
 
-test: setup
+# ruff (pyproject.toml [tool.ruff]) and mypy ([tool.mypy]): the tests run only on code both accept
+lint: setup-python
+	$(PYTHON) -m ruff check .
+	$(PYTHON) -m mypy
+
+test: setup lint
 	$(PYTHON) -c "import hwio.batch"  # compile the tick kernels once (13–26 s), before anything is timed
-	$(PYTHON) -m pytest -q
+	$(PYTHON) -m pytest -q --durations=25
+
+# the quick loop while editing: no browser, none of the tests marked slow (tests/conftest.py)
+test-fast: setup-python
+	$(PYTHON) -c "import hwio.batch"
+	$(PYTHON) -m pytest -q -m "not slow and not browser"
 
 reproduce: setup-python
 	powersteer reproduce --out out/reproduce

@@ -62,17 +62,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `python benchmarks/batch_sim.py` from anywhere
 
-from benchmarks.common import Bar, finish, now_utc, parser  # noqa: E402
-from controller.assist import AssistConfig, controller_state_space  # noqa: E402
-from controller.conditions import named_condition  # noqa: E402
-from controller.limiter import LimiterConfig  # noqa: E402
-from controller.loop import LoopCore, TickInputs  # noqa: E402
-from controller.telemetry import FIELDS  # noqa: E402
-from hwio.sim import SimBike, SimConfig, apply_knobs  # noqa: E402
-from server.loop.changes import build_config  # noqa: E402
-from server.loop.client import LoopClient  # noqa: E402
-from server.loop.process import LoopOptions  # noqa: E402
-from hwio.batch import RunSpec, Segment, run as batch_run  # noqa: E402
+from benchmarks.common import Bar, finish, now_utc, parser
+from controller.assist import AssistConfig, controller_state_space
+from controller.conditions import named_condition
+from controller.limiter import LimiterConfig
+from controller.loop import LoopCore, TickInputs
+from controller.telemetry import FIELDS
+from hwio.sim import SimBike, SimConfig, apply_knobs
+from server.loop.changes import build_config
+from server.loop.client import LoopClient
+from server.loop.process import LoopOptions
+from hwio.batch import RunSpec, Segment, run as batch_run
 
 NAME = "batch_sim"
 BAR_X_REALTIME = 200.0
@@ -216,7 +216,7 @@ class PlantModel:
     twist_max: float
 
     @staticmethod
-    def from_sim(sim: SimConfig) -> "PlantModel":
+    def from_sim(sim: SimConfig) -> PlantModel:
         from controller.params import TABLE_I_MOTOR
 
         ground = sim.ground

@@ -35,10 +35,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hwio.emulator import BikeEmulator  # noqa: E402
-from hwio.frames import MOTOR_TORQUE_CMD, load_database  # noqa: E402
-from hwio.sim import SimBike  # noqa: E402
-from hwio.socketcand_server import SocketcandServerBus  # noqa: E402
+from hwio.emulator import BikeEmulator
+from hwio.frames import MOTOR_TORQUE_CMD, load_database
+from hwio.sim import SimBike
+from hwio.socketcand_server import SocketcandServerBus
 
 CMD_ID = load_database().get_message_by_name(MOTOR_TORQUE_CMD).frame_id
 TX_FRAMES_PER_S = 2200  # Encoders + RiderTorque at 1 kHz, Imu + DriveStatus at 100 Hz

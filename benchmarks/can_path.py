@@ -51,14 +51,14 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from benchmarks.can_analysis import align, counts_over, dist_us, gap_episodes, measured_bus_load, newest_stamp_before  # noqa: E402
-from benchmarks.common import REPO, Bar, finish, now_utc, parser  # noqa: E402
-from benchmarks.serve_load import LoadSpec, ServerProcess, offered_load  # noqa: E402
-from hwio.can_backend import CanBike  # noqa: E402
-from hwio.frames import bus_load, load_database, nominal_frame_bits, worst_case_frame_bits  # noqa: E402
-from server.loop.shm import FRAME_TX, LoopShm  # noqa: E402
+from benchmarks.can_analysis import align, counts_over, dist_us, gap_episodes, measured_bus_load, newest_stamp_before
+from benchmarks.common import REPO, Bar, finish, now_utc, parser
+from benchmarks.serve_load import LoadSpec, ServerProcess, offered_load
+from hwio.can_backend import CanBike
+from hwio.frames import bus_load, load_database, nominal_frame_bits, worst_case_frame_bits
+from server.loop.shm import FRAME_TX, LoopShm
 
 BITRATES = (1_000_000, 500_000)
 CONTROL_HZ = 1000.0

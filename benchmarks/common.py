@@ -154,7 +154,7 @@ def finish(
     result = {
         "benchmark": name,
         "smoke": bool(getattr(args, "smoke", False)),
-        "started_utc": (started or datetime.datetime.now(datetime.timezone.utc)).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "started_utc": (started or datetime.datetime.now(datetime.UTC)).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "machine": machine_info(),
         "parameters": parameters,
@@ -180,4 +180,4 @@ def finish(
 
 
 def now_utc() -> datetime.datetime:
-    return datetime.datetime.now(datetime.timezone.utc)
+    return datetime.datetime.now(datetime.UTC)

@@ -27,14 +27,14 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from benchmarks.common import Bar, finish, machine, now_utc, parser  # noqa: E402
-from controller.analysis import stability  # noqa: E402
-from controller.assist import AssistConfig, AssistController, AssistMode  # noqa: E402
-from controller.limiter import LimiterConfig, TorqueLimiter  # noqa: E402
-from controller.loop import LoopCore, TickInputs  # noqa: E402
-from controller.sample import Health, SensorSample  # noqa: E402
+from benchmarks.common import Bar, finish, machine, now_utc, parser
+from controller.analysis import stability
+from controller.assist import AssistConfig, AssistController, AssistMode
+from controller.limiter import LimiterConfig, TorqueLimiter
+from controller.loop import LoopCore, TickInputs
+from controller.sample import Health, SensorSample
 
 COUNT_RAD = 2 * math.pi / 10_000
 

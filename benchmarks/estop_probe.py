@@ -44,10 +44,10 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.http_floor import RawHttp  # noqa: E402
-from controller.telemetry import COLUMN, TelemetryRing  # noqa: E402
-from server.loop import shm as shm_words  # noqa: E402
-from server.loop.shm import LoopShm, ShmLayout  # noqa: E402
+from benchmarks.http_floor import RawHttp
+from controller.telemetry import COLUMN, TelemetryRing
+from server.loop import shm as shm_words
+from server.loop.shm import LoopShm, ShmLayout
 
 POLL_S = 1e-4
 SAFE, ASSIST = COLUMN["safe_state"], COLUMN["assist_torque_nm"]

@@ -23,11 +23,11 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import finish, now_utc, parser  # noqa: E402
-from controller.telemetry import FIELDS, TelemetryRing  # noqa: E402
-from server.experiments.live import RowBuffer  # noqa: E402
-from server.loop.pump import TelemetryPump  # noqa: E402
-from server.recording.recorder import Recorder  # noqa: E402
+from benchmarks.common import finish, now_utc, parser
+from controller.telemetry import FIELDS, TelemetryRing
+from server.experiments.live import RowBuffer
+from server.loop.pump import TelemetryPump
+from server.recording.recorder import Recorder
 
 SINK_SETS = ("none", "row_buffer", "recorder_and_row_buffer")
 BLOCKS = (10, 1000)

@@ -63,13 +63,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks import supervision  # noqa: E402
-from benchmarks.common import REPO, Bar, cpu_times, finish, now_utc, parser, steal_fraction  # noqa: E402
-from benchmarks import http_floor  # noqa: E402
-from benchmarks.pacing_probe import PERIOD_S, summarise  # noqa: E402
-from controller.loop import SensorGapPolicy  # noqa: E402
-from server.loop.pacing import catch_up_periods  # noqa: E402
-from benchmarks.serve_load import LoadSpec, ServerProcess, become_subreaper, live_mark, offered_load, sim_over_wall  # noqa: E402
+from benchmarks import supervision
+from benchmarks.common import REPO, Bar, cpu_times, finish, now_utc, parser, steal_fraction
+from benchmarks import http_floor
+from benchmarks.pacing_probe import PERIOD_S, summarise
+from controller.loop import SensorGapPolicy
+from server.loop.pacing import catch_up_periods
+from benchmarks.serve_load import LoadSpec, ServerProcess, become_subreaper, live_mark, offered_load, sim_over_wall
 
 VARIANTS = ("default", "no_rt", "loop_cpu", "no_lock_memory", "loop_gc_off", "loop_gc_on")
 QUIET_PROBE_P99_US = 200.0

@@ -31,8 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import cpu_times, steal_fraction  # noqa: E402
-from server.loop.pacing import ClockPacer  # noqa: E402
+from benchmarks.common import cpu_times, steal_fraction
+from server.loop.pacing import ClockPacer
 
 PERIOD_S = 1e-3
 

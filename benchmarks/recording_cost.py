@@ -33,11 +33,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import finish, now_utc, parser  # noqa: E402
-from controller.telemetry import FIELDS, TelemetryRing  # noqa: E402
-from server.loop.pump import TelemetryPump  # noqa: E402
-from server.recording.capture import CaptureBuffer  # noqa: E402
-from server.recording.recorder import Recorder  # noqa: E402
+from benchmarks.common import finish, now_utc, parser
+from controller.telemetry import FIELDS, TelemetryRing
+from server.loop.pump import TelemetryPump
+from server.recording.capture import CaptureBuffer
+from server.recording.recorder import Recorder
 
 BLOCK_ROWS = 10
 """Rows per pump call at 1 kHz with the pump's 10 ms period."""

@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import DEFAULT_OUT_DIR, REPO, parser  # noqa: E402
+from benchmarks.common import DEFAULT_OUT_DIR, REPO, parser
 
 BENCHMARKS: dict[str, list[str]] = {
     "controller_tick": [],

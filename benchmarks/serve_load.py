@@ -30,7 +30,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
+from collections.abc import Awaitable, Callable
 
 import httpx
 import numpy as np
@@ -274,7 +275,7 @@ async def _view_client(url: str, stop: asyncio.Event, counts: list[int]) -> None
         while not stop.is_set():
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=0.2)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             counts[0] += len(raw)
             counts[1] += 1

@@ -27,9 +27,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import Bar, finish, now_utc, parser  # noqa: E402
-from benchmarks.serve_load import ServerProcess, become_subreaper, process_cpu_s  # noqa: E402
-from server.experiments.runs import FINAL  # noqa: E402  (a sweep ends in the same statuses as a run)
+from benchmarks.common import Bar, finish, now_utc, parser
+from benchmarks.serve_load import ServerProcess, become_subreaper, process_cpu_s
+from server.experiments.runs import FINAL
 
 
 def run_sweep(server: ServerProcess, duration_s: float, grid: dict[str, list[Any]], timeout_s: float = 600.0) -> dict[str, Any]:
@@ -96,7 +96,7 @@ def main() -> None:
              f"(c) distinct configs {figures['c_distinct_configs']['x_realtime_aggregate']:.0f}× "
              f"({figures['c_distinct_configs']['ran']} ran, {figures['c_distinct_configs']['refused']} refused)",
              "wall = POST → final status seen by a 0.05 s poll (client side); simulated = Σ rows' simulated_s of points that ran"]
-    finish("sweep_throughput", args, {"duration_s": duration, "cases": {n: g for n, g in cases}}, figures, bars, notes, started)
+    finish("sweep_throughput", args, {"duration_s": duration, "cases": dict(cases)}, figures, bars, notes, started)
 
 
 if __name__ == "__main__":

@@ -41,15 +41,15 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import httpx  # noqa: E402
-import msgspec  # noqa: E402
-import numpy as np  # noqa: E402
-import viser  # noqa: E402
-import websockets  # noqa: E402
-import zstandard  # noqa: E402
+import httpx
+import msgspec
+import numpy as np
+import viser
+import websockets
+import zstandard
 
-from benchmarks.common import Bar, finish, now_utc, parser  # noqa: E402
-from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer, viser_camera_message  # noqa: E402
+from benchmarks.common import Bar, finish, now_utc, parser
+from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer, viser_camera_message
 
 BYTES_PER_CLIENT_LIMIT = 200_000.0
 """Bar: websocket bytes/s per connected view client with two clients, B/s."""
@@ -171,7 +171,7 @@ async def _client(
         while time.perf_counter() < t_end_settle:
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=0.2)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if decode:
                 payload, _ = _decode(raw, zd)  # type: ignore[arg-type]
@@ -185,7 +185,7 @@ async def _client(
         while (now := time.perf_counter()) - t0 < duration_s:
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=max(0.01, duration_s - (now - t0)))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
             nbytes += len(raw)
             frames += 1

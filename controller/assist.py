@@ -262,7 +262,7 @@ class AssistConfig:
         """f_c/ω_s: the steepest slope of the friction compensation (at rest), N·m·s/rad."""
         return self.friction_compensation_nm / self.friction_velocity_rad_s
 
-    def with_paper_target(self) -> "AssistConfig":
+    def with_paper_target(self) -> AssistConfig:
         """The paper's law: target G_R = Table I's empty handlebar (the plant's `ideal`), the
         paper's Q (no lead), nothing added after the DOB."""
         return replace(
@@ -282,7 +282,7 @@ class AssistConfig:
                 return spring.value
         return "custom"
 
-    def with_spring(self, spring: SpringType | str) -> "AssistConfig":
+    def with_spring(self, spring: SpringType | str) -> AssistConfig:
         return replace(self, plant=self.plant.with_spring(spring))
 
     @property
@@ -292,7 +292,7 @@ class AssistConfig:
         j, c = unassisted_target(self.plant)
         return math.isclose(self.target_inertia_kgm2, j, rel_tol=1e-12) and math.isclose(self.target_damping_nms_per_rad, c, rel_tol=1e-12)
 
-    def with_model(self, plant: PlantParams) -> "AssistConfig":
+    def with_model(self, plant: PlantParams) -> AssistConfig:
         """The same law on another model (another bike's identified parameters). An unassisted target
         moves to the new model's J_H + J_M, C_H + C_M — the default tuning stays "no assist" on any
         bike instead of becoming an assist (or its opposite) of the difference; a target the user
@@ -603,7 +603,7 @@ class AssistController:
             bicycle_commit(b.table, b.parameters, b.state, motor_torque_applied_nm)
         self._pending = False
 
-    def prepare(self, config: AssistConfig) -> "PreparedConfig":
+    def prepare(self, config: AssistConfig) -> PreparedConfig:
         """Discretise the filters for `config` (≈10 ms of scipy): call off the control loop,
         then hand the result to `reconfigure` at a tick boundary, where it costs only floats."""
         if (config.sample_hz, config.discretization) != (self._config.sample_hz, self._config.discretization):
@@ -612,7 +612,7 @@ class AssistController:
         tables = _bicycle_tables(config) if config.mode is AssistMode.BICYCLE else None
         return PreparedConfig(config, {name: block.prepare(specs[name]) for name, block in self._blocks.items()}, tables)
 
-    def reconfigure(self, config: "AssistConfig | PreparedConfig") -> None:
+    def reconfigure(self, config: AssistConfig | PreparedConfig) -> None:
         """Apply a new configuration at a tick boundary, bumplessly.
 
         Mode and gain changes need nothing more; ω_c, Q variant and plant changes re-place every

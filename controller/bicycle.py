@@ -50,7 +50,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from functools import cached_property
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -143,7 +144,7 @@ class WhippleParameters:
         return asdict(self)
 
     @staticmethod
-    def from_mapping(values: Mapping[str, Any]) -> "WhippleParameters":
+    def from_mapping(values: Mapping[str, Any]) -> WhippleParameters:
         """A custom set from a JSON-able mapping with exactly the 25 benchmark names; ValueError otherwise."""
         names = {f.name for f in fields(WhippleParameters)}
         unknown, missing = set(values) - names, names - set(values)
@@ -203,7 +204,7 @@ class RigidBody:
             inertia_tensor(self.ixx, self.iyy, self.izz, self.ixz, name="lumped body")
 
     @staticmethod
-    def box(mass_kg: float, x_m: float, z_m: float, length_m: float, width_m: float, height_m: float) -> "RigidBody":
+    def box(mass_kg: float, x_m: float, z_m: float, length_m: float, width_m: float, height_m: float) -> RigidBody:
         """A uniform box (fore–aft length, lateral width, height), its edges along the axes."""
         m = mass_kg
         return RigidBody(

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 PAPER_RANGES_NM: dict[str, tuple[float, float]] = {"1": (-3.0, 4.0), "2": (-3.0, 6.0), "3": (-3.0, 4.0)}
 """Measured rider-torque ranges of the paper (N·m); condition 3's is 'within condition 1's'."""

@@ -66,7 +66,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Mapping, Sequence, cast
+from typing import Any, cast
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -101,7 +102,7 @@ class FitResult:
 def combine(fits: Sequence[FitResult]) -> dict[str, Any]:
     """The body of GET /api/identification/{id} without the status: every parameter identified so
     far (None for those no fit produced) and each fit's diagnostics under its kind."""
-    parameters: dict[str, Any] = {name: None for name in PARAMETER_NAMES}
+    parameters: dict[str, Any] = dict.fromkeys(PARAMETER_NAMES)
     for fit in fits:
         parameters.update({name: est.as_dict() for name, est in fit.parameters.items()})
     return {"parameters": parameters, "fit": {fit.kind: dict(fit.diagnostics) for fit in fits}}
@@ -164,7 +165,7 @@ class Recording:
             return self.encoder_quantum_rad, self.encoder_quantum_rad
         return _grid_step(self.theta_h_rad), _grid_step(self.theta_m_rad)
 
-    def requantised(self, factor: int, phase: float) -> "Recording":
+    def requantised(self, factor: int, phase: float) -> Recording:
         """The same run as an encoder `factor` times coarser would have read it, its grid shifted
         by `phase` of a coarse count (both angles; one without a known count is left as is)."""
         angles = []

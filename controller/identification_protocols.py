@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -189,7 +190,7 @@ class MotorProtocol:
 
     @classmethod
     def for_stiffness(cls, k_nm_per_rad: float, ringing_twists_rad: Sequence[float] = (0.03, 0.06, 0.09, 0.12),
-                      max_torque_nm: float = 4.5, **kwargs: Any) -> "MotorProtocol":
+                      max_torque_nm: float = 4.5, **kwargs: Any) -> MotorProtocol:
         """Steps sized for a spring of stiffness k (N·m/rad, e.g. the spring test's): each rings
         with the amplitude given in `ringing_twists_rad` (peak twist about twice that), scaled
         down together if the largest would need more than `max_torque_nm`."""

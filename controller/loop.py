@@ -35,7 +35,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable
+from collections.abc import Callable
 
 from controller.assist import AssistConfig, AssistController, PreparedConfig
 from controller.limiter import LimiterConfig, TorqueLimiter

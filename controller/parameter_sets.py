@@ -19,7 +19,8 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 from controller.params import (
     SPRING_STIFFNESS_NM_PER_RAD,
@@ -162,7 +163,7 @@ class ParameterSet:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "ParameterSet":
+    def from_dict(cls, data: Mapping[str, Any]) -> ParameterSet:
         """The inverse of `as_dict`; ValueError for a missing, unknown or invalid field."""
         if not isinstance(data, Mapping):
             raise ValueError("a parameter set must be a JSON object")

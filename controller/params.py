@@ -92,15 +92,15 @@ class PlantParams:
     def __post_init__(self) -> None:
         _require_positive("spring_stiffness_nm_per_rad", self.spring_stiffness_nm_per_rad)
 
-    def with_spring(self, spring: SpringType | str) -> "PlantParams":
+    def with_spring(self, spring: SpringType | str) -> PlantParams:
         """The same rig with the other spring set fitted."""
         return replace(self, spring_stiffness_nm_per_rad=SPRING_STIFFNESS_NM_PER_RAD[SpringType(spring)])
 
-    def with_stiffness(self, stiffness_nm_per_rad: float) -> "PlantParams":
+    def with_stiffness(self, stiffness_nm_per_rad: float) -> PlantParams:
         """The same rig with a custom spring, k in N·m/rad."""
         return replace(self, spring_stiffness_nm_per_rad=stiffness_nm_per_rad)
 
-    def with_load_mass(self, mass_kg: float) -> "PlantParams":
+    def with_load_mass(self, mass_kg: float) -> PlantParams:
         """The same rig with another front-seat mass as the `loaded` handlebar (see `handlebar_for_mass`)."""
         return replace(self, loaded=handlebar_for_mass(mass_kg, self.ideal, TABLE_I_LOADED))
 

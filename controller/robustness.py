@@ -59,7 +59,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 from scipy.optimize import minimize
@@ -125,7 +125,7 @@ class Envelope:
             self.tyre_stiffness_nm_per_rad[1] + self.arm_stiffness_nm_per_rad[1],
         )
 
-    def point(self, mass_kg: float, stiffness_nm_per_rad: float, damping_nms_per_rad: float | None, spring: str, delay: int) -> "EnvelopePoint":
+    def point(self, mass_kg: float, stiffness_nm_per_rad: float, damping_nms_per_rad: float | None, spring: str, delay: int) -> EnvelopePoint:
         """The envelope point of loop coordinates (K total; damping None = hands off), the tyre
         taking as much of K as its range allows."""
         if damping_nms_per_rad is None:

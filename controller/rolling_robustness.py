@@ -252,9 +252,8 @@ def rolling_guard(config: AssistConfig, envelope: RollingEnvelope = DEFAULT_ROLL
                 for delay in envelope.delays:
                     off = _sigma(np.linalg.eigvals(plant[0]), config.dt_s)[0]
                     loops: list[tuple[str, float | None, NDArray[np.float64]]] = []
-                    if not bicycle or v <= law.handover_speed_m_s:
-                        if config.standstill_law is not AssistMode.OFF:
-                            loops.append((config.standstill_law.value, None, _standstill_law_loop(config, plant, delay)))
+                    if (not bicycle or v <= law.handover_speed_m_s) and config.standstill_law is not AssistMode.OFF:
+                        loops.append((config.standstill_law.value, None, _standstill_law_loop(config, plant, delay)))
                     if bicycle and v >= v_off:
                         if law.estimate_load:
                             observed = {min(max(load + e, 0.0), ba.LOAD_MAX_KG) for e in (-LOAD_ESTIMATE_ERROR_KG, 0.0, LOAD_ESTIMATE_ERROR_KG)}

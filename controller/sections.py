@@ -23,7 +23,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Literal, Sequence, cast
+from typing import Any, Literal, cast
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,7 +62,7 @@ class SectionSpec:
     @staticmethod
     def from_physical(
         omega_rad_s: float, damping: float, s2: float = 0.0, s1: float = 0.0, s0: float = 1.0
-    ) -> "SectionSpec":
+    ) -> SectionSpec:
         """Section with numerator s2·s² + s1·s + s0 in powers of the physical s."""
         return SectionSpec(omega_rad_s, damping, s2 * omega_rad_s**2, s1 * omega_rad_s, s0)
 

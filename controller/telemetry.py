@@ -77,7 +77,7 @@ def telemetry_row(
 def state_body(row: dict[str, float] | None, tick: int) -> dict[str, Any]:
     """GET /api/state body from the newest row (None before the first tick): NaN → None, safe_state → bool."""
     if row is None:
-        body: dict[str, Any] = {name: None for name in FIELDS}
+        body: dict[str, Any] = dict.fromkeys(FIELDS)
         body["safe_state"] = None
     else:
         body = {name: (value if math.isfinite(value) else None) for name, value in row.items()}

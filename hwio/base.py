@@ -131,7 +131,7 @@ class BikeIO(abc.ABC):
         then: POST /api/sim/rest; SimBike's is the reference)."""
         raise NotImplementedError(f"backend {self.name!r} has no simulated bike to put at rest")
 
-    def __enter__(self) -> "BikeIO":
+    def __enter__(self) -> BikeIO:
         return self
 
     def __exit__(

@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
+from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -191,7 +192,7 @@ def _excitation_array(excitation: Excitation | None) -> NDArray[np.float64]:
         " boolean, boolean, float64, float64[::1],"
         " float64[:, ::1], float64[::1], float64[::1], float64[::1],"
         " boolean, float64[::1], float64[::1], float64[::1], float64[::1])")
-def fast_ticks(n, rows, row0, st, p, rp, table, coef, cstate, bounds, n_theta, plan, outputs,  # type: ignore[no-untyped-def]
+def fast_ticks(n, rows, row0, st, p, rp, table, coef, cstate, bounds, n_theta, plan, outputs,
                lim_cfg, lim_st, osc_cfg, osc_st, monitor, safe, cut, dt_s, excitation,
                cstate_saved, lim_saved, osc_saved, true_torque, bicycle, btable, bparams, bstate, bstate_saved):
     """Up to `n` ticks of read → LoopCore.tick's steady path → write, rows from `row0` on (see the

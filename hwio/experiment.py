@@ -18,7 +18,8 @@ import argparse
 import itertools
 import math
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Iterable
+from typing import Any
+from collections.abc import Callable, Iterable
 
 import numpy as np
 

@@ -21,7 +21,8 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import can
 import cantools
@@ -200,7 +201,7 @@ class FrameCodec:
             raise FrameError("checksum", f"{message.name}: checksum mismatch")
         try:
             signals = message.decode(data, decode_choices=False, scaling=True)
-        except Exception as exc:  # cantools raises several types for malformed payloads
+        except Exception as exc:  # noqa: BLE001 - cantools raises several types for malformed payloads
             raise FrameError("decode", f"{message.name}: {exc}") from None
         assert isinstance(signals, dict)  # decode_containers=False: a container raises, any other a dict
         return DecodedFrame(message.name, dict(signals), int(data[COUNTER_BYTE]) & 0x0F)

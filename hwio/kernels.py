@@ -77,7 +77,7 @@ _PHILOX_W0, _PHILOX_W1 = np.uint64(0x9E3779B9), np.uint64(0xBB67AE85)
 
 
 @kernel("UniTuple(uint64, 4)(uint64, uint64, uint64, uint64, uint64, uint64)")
-def philox4x32_10(c0, c1, c2, c3, k0, k1):  # type: ignore[no-untyped-def]
+def philox4x32_10(c0, c1, c2, c3, k0, k1):
     """Philox4x32 with 10 rounds of the counter (c0…c3) under the key (k0, k1), 32-bit words in uint64."""
     for _ in range(10):
         p0 = _PHILOX_M0 * c0
@@ -89,7 +89,7 @@ def philox4x32_10(c0, c1, c2, c3, k0, k1):  # type: ignore[no-untyped-def]
 
 
 @kernel("float64(float64, float64, float64)")
-def gaussian_noise(seed_lo, seed_hi, counter):  # type: ignore[no-untyped-def]
+def gaussian_noise(seed_lo, seed_hi, counter):
     """A standard normal that depends only on the 64-bit seed (two 32-bit halves) and the counter."""
     k = np.uint64(counter)
     w0, w1, w2, w3 = philox4x32_10(k & _M32, k >> _S32, np.uint64(0), np.uint64(0), np.uint64(seed_lo), np.uint64(seed_hi))
@@ -108,7 +108,7 @@ def seed_words(seed: int) -> tuple[float, float]:
 
 
 @kernel("float64(float64[::1], float64)")
-def toddler_torque(p, t_s):  # type: ignore[no-untyped-def]
+def toddler_torque(p, t_s):
     """T_c (N·m) at t_s of the grab packed in `p` (`hwio.toddler.ToddlerGrab`: shove or shake)."""
     kind = p[P_TODDLER]
     start = p[P_TODDLER_START]
@@ -124,7 +124,7 @@ def toddler_torque(p, t_s):  # type: ignore[no-untyped-def]
 
 
 @kernel("void(float64[::1], float64[::1], float64[::1], float64[::1])")
-def standstill_period(st, p, rp, table):  # type: ignore[no-untyped-def]
+def standstill_period(st, p, rp, table):
     """Integrate the standstill rig over one period (`substeps` semi-implicit Euler steps).
 
     Dry friction (Karnopp), per axis, with F the sum of every non-friction torque on it: the
@@ -173,7 +173,7 @@ def standstill_period(st, p, rp, table):  # type: ignore[no-untyped-def]
 
 
 @kernel("void(float64[::1], float64[::1], float64[::1], float64[::1])")
-def rolling_period(st, p, rp, table):  # type: ignore[no-untyped-def]
+def rolling_period(st, p, rp, table):
     """Integrate the rolling bike over one period: `hwio.rolling.step` one substep at a time, the
     rider (impedance or open-loop torque) and the toddler evaluated every substep, or the slalom
     rider's torque held over the period. A bike that has fallen over (|roll| beyond P_FALLEN_ROLL)
@@ -199,7 +199,7 @@ def rolling_period(st, p, rp, table):  # type: ignore[no-untyped-def]
 
 
 @kernel("float64(float64[::1], float64[::1], float64[::1], float64[::1])")
-def rider_torque_now(st, p, rp, table):  # type: ignore[no-untyped-def]
+def rider_torque_now(st, p, rp, table):
     """T_H (N·m) the rider applies at the current t_k (the slalom rider: the one held from t_k)."""
     if p[P_ROLLING_BIKE] != 0.0:
         if int(rp[R_KIND]) == SLALOM:
@@ -209,7 +209,7 @@ def rider_torque_now(st, p, rp, table):  # type: ignore[no-untyped-def]
 
 
 @kernel("UniTuple(float64, 2)(float64[::1], float64[::1])")
-def roll_now(st, p):  # type: ignore[no-untyped-def]
+def roll_now(st, p):
     """(roll rad, roll rate rad/s) of whichever model runs: what the (ideal) IMU reads."""
     if p[P_ROLLING_BIKE] != 0.0:
         return st[S_ROLLING + rolling.ROLL], st[S_ROLLING + rolling.ROLL_RATE]
@@ -217,7 +217,7 @@ def roll_now(st, p):  # type: ignore[no-untyped-def]
 
 
 @kernel("void(float64[::1], float64[::1], float64[::1], float64[::1])")
-def measure(st, p, rp, table):  # type: ignore[no-untyped-def]
+def measure(st, p, rp, table):
     """The sample at t_k into S_MEAS_*: quantised encoders, the torque sensor (offset, seeded noise
     of this tick; NaN on a bike without one), the transport delay, and the health of the state; the
     true rider torque into S_RIDER_TRUE."""
@@ -271,7 +271,7 @@ sample's numbers, as the kernels return them (the order of `controller.sample.Se
 
 
 @kernel("float64(float64[::1], float64[::1])")
-def speed_now(st, p):  # type: ignore[no-untyped-def]
+def speed_now(st, p):
     """The forward speed (m/s) the (ideal) wheel-speed sensor reads: the rolling bike's, 0 on the standstill rig."""
     if p[P_ROLLING_BIKE] != 0.0:
         return st[S_ROLLING + rolling.SPEED]
@@ -279,7 +279,7 @@ def speed_now(st, p):  # type: ignore[no-untyped-def]
 
 
 @kernel(f"{SampleValues}(float64[::1], float64[::1])")
-def sample_values(st, p):  # type: ignore[no-untyped-def]
+def sample_values(st, p):
     """The numbers of the sample the last `sim_read` measured (see SampleValues)."""
     roll, roll_rate = roll_now(st, p)
     return (st[S_T], st[S_MEAS_THETA_H], st[S_MEAS_THETA_M], st[S_MEAS_TORQUE], roll, roll_rate, speed_now(st, p),
@@ -287,7 +287,7 @@ def sample_values(st, p):  # type: ignore[no-untyped-def]
 
 
 @kernel(f"{SampleValues}(float64[::1], float64[::1], float64[::1], float64[::1])")
-def sim_read(st, p, rp, table):  # type: ignore[no-untyped-def]
+def sim_read(st, p, rp, table):
     """`SimBike.read`'s numerics: advance one period (not on the first call), then measure at t_k;
     the sample's numbers (see SampleValues)."""
     if st[S_STARTED] != 0.0:
@@ -303,7 +303,7 @@ def sim_read(st, p, rp, table):  # type: ignore[no-untyped-def]
 
 
 @kernel("void(float64[::1], float64[::1], float64)")
-def sim_write(st, p, motor_torque_nm):  # type: ignore[no-untyped-def]
+def sim_write(st, p, motor_torque_nm):
     """`SimBike.write`'s numerics: hold T_M (N·m) over the coming period, clipped to the drive's
     limit; a non-finite command is counted and taken as zero."""
     st[S_WRITES] += 1.0

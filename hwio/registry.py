@@ -46,7 +46,7 @@ def open_backend(name: str, **options: Any) -> BikeIO:
     return backend_class(name)(**options)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def backend_capabilities(name: str) -> BackendCapabilities:
     """What backend `name` declares (its class's `capabilities`), read without opening it (its
     module is imported; no hardware is touched). A name whose class cannot be resolved in this

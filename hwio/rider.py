@@ -46,7 +46,8 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -84,16 +85,16 @@ def _finite(name: str, value: Any, low: float | None = None, high: float | None 
 
 
 @kernel("UniTuple(float64, 2)(float64)")
-def _min_jerk(fraction):  # type: ignore[no-untyped-def]
+def _min_jerk(fraction):
     """Minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ and ds/dτ, for τ in [0, 1]."""
-    t = 0.0 if 0.0 > fraction else (1.0 if 1.0 < fraction else fraction)  # = min(max(fraction, 0.0), 1.0)
+    t = 0.0 if fraction < 0.0 else (1.0 if fraction > 1.0 else fraction)  # = min(max(fraction, 0.0), 1.0)
     s = t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
     ds = 30.0 * t * t * (1.0 - t) * (1.0 - t)
     return s, ds
 
 
 @kernel("UniTuple(float64, 2)(float64[::1], float64[::1], float64)")
-def profile_aim(rp, table, t):  # type: ignore[no-untyped-def]
+def profile_aim(rp, table, t):
     """(θ_ref rad, ω_ref rad/s) of the aim profile packed in `rp` at profile time t (s); see each factory."""
     kind = int(rp[R_KIND])
     p = R_P
@@ -153,18 +154,18 @@ def profile_aim(rp, table, t):  # type: ignore[no-untyped-def]
 
 
 @kernel("float64[::1](float64[::1], float64[::1], float64[::1])")
-def profile_aims(rp, table, t_s):  # type: ignore[no-untyped-def]
+def profile_aims(rp, table, t_s):
     """θ_ref (rad) of the aim profile packed in `rp` at each sim time of `t_s` (s): the profile time
     is t − rp[R_T0], held at 0 before it (as `Rider.aim_rad`, for a whole run's samples at once)."""
     out = np.empty(t_s.shape[0])
     for i in range(t_s.shape[0]):
         tau = t_s[i] - rp[R_T0]
-        out[i] = profile_aim(rp, table, 0.0 if 0.0 > tau else tau)[0]
+        out[i] = profile_aim(rp, table, 0.0 if tau < 0.0 else tau)[0]
     return out
 
 
 @kernel("float64(float64[::1], float64)")
-def open_loop_torque(rp, t):  # type: ignore[no-untyped-def]
+def open_loop_torque(rp, t):
     """T_H (N·m) of the open-loop torque profile packed in `rp` at profile time t (s)."""
     kind = int(rp[R_KIND])
     p = R_P
@@ -173,7 +174,7 @@ def open_loop_torque(rp, t):  # type: ignore[no-untyped-def]
         fade = 1.0
         if ramp > 0.0:
             fade = t / ramp
-            fade = 1.0 if 1.0 < fade else fade  # = min(t / ramp, 1.0)
+            fade = 1.0 if fade > 1.0 else fade  # = min(t / ramp, 1.0)
         return amp * fade * math.sin(w * t)
     if kind == TORQUE_CHIRP:
         return torque_chirp_kernel(t, rp[p], rp[p + 1], rp[p + 2], rp[p + 3], rp[p + 4], rp[p + 5])
@@ -181,7 +182,7 @@ def open_loop_torque(rp, t):  # type: ignore[no-untyped-def]
 
 
 @kernel("float64(float64[::1], float64[::1], float64, float64, float64)")
-def rider_torque(rp, table, t_s, theta_rad, omega_rad_s):  # type: ignore[no-untyped-def]
+def rider_torque(rp, table, t_s, theta_rad, omega_rad_s):
     """T_H (N·m) at sim time t_s with the handlebar at θ_H (rad), ω_H (rad/s): an open-loop torque
     rider's profile, or the impedance around an aim (see `Rider`). NaN for the slalom rider."""
     kind = int(rp[R_KIND])
@@ -214,7 +215,7 @@ class Profile:
     params: tuple[float, ...]
     table: NDArray[np.float64] = field(default_factory=lambda: EMPTY_TABLE)
 
-    def array(self, t0_s: float = 0.0, impedance: "RiderImpedance | None" = None) -> NDArray[np.float64]:
+    def array(self, t0_s: float = 0.0, impedance: RiderImpedance | None = None) -> NDArray[np.float64]:
         """The rider array (R_* layout) of this profile with a start time and an impedance."""
         imp = impedance or RiderImpedance()
         rp = np.zeros(R_P + len(self.params))
@@ -470,10 +471,10 @@ class Rider:
         if not self.aims:
             return None
         tau = t_s - self.t0_s
-        return float(profile_aim(self.array, self.table, 0.0 if 0.0 > tau else tau)[0])  # max(t − t0, 0)
+        return float(profile_aim(self.array, self.table, 0.0 if tau < 0.0 else tau)[0])  # max(t − t0, 0)
 
     def aims_rad(self, t_s: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """`aim_rad` at every time of `t_s` (s) at once, rad (None for a rider who aims at nothing)."""
         if not self.aims:
             return None
-        return profile_aims(self.array, self.table, np.ascontiguousarray(t_s, dtype=np.float64))  # type: ignore[no-any-return]
+        return profile_aims(self.array, self.table, np.ascontiguousarray(t_s, dtype=np.float64))

@@ -41,7 +41,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -442,8 +443,8 @@ class SlalomSummary:
     finite: bool
 
 
-def ride_slalom(bike: "RollingBike", rider: NDArray[np.float64], course: SlalomCourse,
-                controller: "AssistController | None" = None, limiter: "TorqueLimiter | None" = None,
+def ride_slalom(bike: RollingBike, rider: NDArray[np.float64], course: SlalomCourse,
+                controller: AssistController | None = None, limiter: TorqueLimiter | None = None,
                 record: dict[str, list[float]] | None = None) -> SlalomSummary:
     """Ride `course` once with the preview rider `rider` (`pack_preview_rider`) on `bike`, the assist
     (if given) closed around it tick by tick as the loop runs it: read → rider → compute(θ_H, T_H)

@@ -9,7 +9,8 @@ they can be rendered from any thread without matplotlib's global state.
 from __future__ import annotations
 
 import io
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg

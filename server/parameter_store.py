@@ -27,7 +27,8 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 from controller.assist import AssistConfig
 from controller.parameter_sets import BUILTIN, NAME_PATTERN, ParameterSet, from_identification

@@ -23,7 +23,7 @@ from controller.params import SpringType, default_params
 from controller.qfilter import QVariant
 
 
-def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     parser = subparsers.add_parser("reproduce", help="regenerate the paper's Figs 13-15 (PNG + CSV)")
     parser.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory")
     parser.add_argument("--omega-c-hz", type=float, default=AssistConfig().omega_c_hz, help="cut-off of Q(s), Hz")

@@ -32,7 +32,8 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from server.worker_exit import exit_how
 
@@ -235,5 +236,5 @@ class SupervisedPool:
         if self.on_death is not None:
             try:
                 self.on_death(gen.death)
-            except Exception:  # noqa: BLE001 - the report must not end the supervision
+            except Exception:
                 log.exception("reporting the death of %s %s failed", self.what, dead)

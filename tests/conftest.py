@@ -5,6 +5,10 @@ profiles, emulator status files — in this process and, through TMPDIR, in the 
 starts) goes under one root per session, removed when the session ends. A run used to leave
 ≈ 200 directories in /tmp.
 
+Markers (pyproject.toml): `browser` is set here on every test that uses the `page` or `browser`
+fixture; `slow` is set by the modules whose tests take ten seconds or more (measured with
+`--durations`, which `make test` prints). `make test-fast` runs the rest.
+
 A verdict must never depend on the machine's speed or load, nor on luck: no per-example
 deadline (Hypothesis' default 200 ms is a timing assertion), and derandomised, so every run
 tries the same examples (the ones the property tests were checked against, mutants included).
@@ -16,11 +20,18 @@ import os
 import shutil
 import tempfile
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 SESSION_TMP = tempfile.mkdtemp(prefix="powersteer-tests-")
 tempfile.tempdir = SESSION_TMP
 os.environ["TMPDIR"] = SESSION_TMP
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if {"page", "browser"} & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.browser)
 
 
 def pytest_sessionfinish(session: object, exitstatus: int) -> None:

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import contextlib
 import http
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any
+from collections.abc import Callable, Iterator, Mapping
 
 import websockets.asyncio.server
 

@@ -18,7 +18,8 @@ import json
 import math
 import threading
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
+from collections.abc import Callable
 
 import viser
 
@@ -271,7 +272,7 @@ class ClientControls:
         try:
             self._source.estop(f"e-stop from the {self._who}")
             self.message.content = "**E-STOP** — safe state latched; Reset to resume"
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any refusal is shown to the person, none may break the view
             self.message.content = f"**E-stop failed:** {describe_refusal(exc)}"
 
     def _on_reset(self, _event: Any) -> None:
@@ -281,7 +282,7 @@ class ClientControls:
         try:
             self._source.reset(self._who)
             self.message.content = "reset: safe state cleared"
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any refusal is shown to the person, none may break the view
             self.message.content = f"**Reset refused:** {describe_refusal(exc)}"
 
 
@@ -308,7 +309,7 @@ def preview_text(source: ViewSource, changes: dict[str, Any]) -> str:
 
 def _coerce(current: Any, value: Any) -> Any:
     """`value` in the type of the control's current value (float for numbers, str for dropdowns)."""
-    if isinstance(current, float) or isinstance(current, int):
+    if isinstance(current, (float, int)):
         try:
             return float(value)
         except (TypeError, ValueError):

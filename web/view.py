@@ -29,7 +29,7 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import viser
@@ -274,7 +274,7 @@ class LiveView:
                 if watched and now - last["status"] >= 1.0 / STATUS_HZ - 1e-3:
                     last["status"] = now
                     self._status_frame()
-            except Exception:  # noqa: BLE001 - the view must never die of one bad frame
+            except Exception:
                 log.exception("live view frame failed")
             next_t += period
             delay = next_t - time.perf_counter()

@@ -263,7 +263,7 @@ class AccessPolicy:
     extra_origins: frozenset[str] = frozenset()
 
     @classmethod
-    def for_server(cls, settings: Settings, port: int | None) -> "AccessPolicy":
+    def for_server(cls, settings: Settings, port: int | None) -> AccessPolicy:
         """The policy of a server bound to settings.host on `port` (0 or None: an ephemeral port)."""
         bind = settings.host.strip().strip("[]").lower()
         hosts = set(LOOPBACK_NAMES) | {h.lower() for h in settings.allowed_hosts}

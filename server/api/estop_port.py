@@ -105,7 +105,7 @@ class PortRules:
                            "rt_priority": self.rt_priority})
 
     @classmethod
-    def from_json(cls, text: str) -> "PortRules":
+    def from_json(cls, text: str) -> PortRules:
         doc = json.loads(text)
 
         def policy(d: dict[str, Any]) -> AccessPolicy:
@@ -126,7 +126,7 @@ class _Client:
     last_active: float = field(default_factory=time.monotonic)
     request: h11.Request | None = None
     body: bytearray = field(default_factory=bytearray)
-    held: tuple[float, "_Answer"] | None = None
+    held: tuple[float, _Answer] | None = None
     """A wrong token's delayed answer and when it is due (CLOCK_MONOTONIC s): meanwhile nothing
     more is read from this connection, and every other connection is served as usual."""
 

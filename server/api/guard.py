@@ -14,7 +14,8 @@ recording of a running experiment, so a run's file shows every change made durin
 from __future__ import annotations
 
 import json
-from typing import Any, Awaitable, Callable
+from typing import Any
+from collections.abc import Awaitable, Callable
 
 from server.api.auth import UNSAFE_METHODS, AccessPolicy
 

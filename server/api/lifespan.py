@@ -19,7 +19,8 @@ import logging
 import os
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any, AsyncIterator, Callable, Mapping
+from typing import Any
+from collections.abc import AsyncIterator, Callable, Mapping
 
 from fastapi import FastAPI
 from threadpoolctl import threadpool_limits
@@ -157,7 +158,7 @@ def _view(loop: LoopClient, settings: Settings, failures: FailedAttempts) -> Any
         return start_view(loop, host=settings.host, port=settings.viser_port, choices=choices,
                           token_required=writes_require_token(settings), token_check=view_token_check(settings, failures),
                           access_check=access_check)
-    except Exception:  # noqa: BLE001 - the loop must run even if the view cannot start
+    except Exception:
         log.exception("live view failed to start; continuing without it")
         return None
 
@@ -165,7 +166,7 @@ def _view(loop: LoopClient, settings: Settings, failures: FailedAttempts) -> Any
 def _quietly(what: str, stop: Callable[[], Any]) -> None:
     try:
         stop()
-    except Exception:  # noqa: BLE001 - shutting down anyway
+    except Exception:
         log.exception("%s failed to stop", what)
 
 

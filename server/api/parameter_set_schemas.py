@@ -38,7 +38,7 @@ def _one_source_schema(schema: dict[str, Any]) -> None:
         {"required": list(PARAMETER_NAMES), "properties": {"from_identification": {"type": "null"}}},
         {"required": ["from_identification"],
          "properties": {"from_identification": {"type": "string"},
-                        **{name: False for name in (*PARAMETER_NAMES, "mass_kg", "ci95")}}},
+                        **dict.fromkeys((*PARAMETER_NAMES, "mass_kg", "ci95"), False)}},
     ]
 
 
@@ -73,7 +73,7 @@ class ParameterSetIn(ParameterSetValues):
     overwrite: bool = Field(False, description="Replace a saved set of this name (never a built-in one).")
 
     @model_validator(mode="after")
-    def _one_source(self) -> "ParameterSetIn":
+    def _one_source(self) -> ParameterSetIn:
         given = [name for name in PARAMETER_NAMES if getattr(self, name) is not None]
         if self.from_identification is not None:
             extra = given + [k for k in ("mass_kg", "ci95") if getattr(self, k) is not None]

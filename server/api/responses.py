@@ -14,7 +14,8 @@ The `Allow` of a 405 is server/api/errors.py's (`allow_header`).
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Iterator
+from typing import Any
+from collections.abc import Iterable, Iterator
 
 from fastapi import FastAPI
 from fastapi.dependencies.models import Dependant

@@ -66,7 +66,7 @@ class ConfigOut(BaseModel):
     velocity_filter_hz: float = Field(description="Corner of the handlebar-velocity estimate, Hz.")
     friction_compensation_nm: float = Field(description="Amplitude of the friction compensation, N·m (0: off).")
     friction_velocity_rad_s: float = Field(description="Handlebar speed at half the friction compensation, rad/s.")
-    standstill_mode: StandstillModeName = Field(description='With assist_mode "bicycle": the law below the hand-over speed.')
+    standstill_mode: StandstillModeName = Field(description='With assist_mode "bicycle": the law below the hand-over speed.')  # type: ignore[valid-type]
     estimate_load: bool = Field(description="The bicycle law estimates the seat's load online (else seat_load_kg).")
     bicycle_gain: float = Field(description="K_b of the bicycle law: N·m of assist per N·m of estimated rider torque.")
     load_share: float = Field(description="c_L of the bicycle law: the share of the load's steering stiffness and damping returned.")
@@ -130,7 +130,7 @@ class ConfigPatch(TuningFields):
                                description="Switch the controller's model to this parameter set (GET /api/parameter-sets); "
                                "the target handlebar stays. Applied before any other field of the change.")
     assist_mode: ModeName = Field(None, description="Assist law.")
-    standstill_mode: StandstillModeName = Field(None, description='With assist_mode "bicycle": the law below the hand-over speed.')
+    standstill_mode: StandstillModeName = Field(None, description='With assist_mode "bicycle": the law below the hand-over speed.')  # type: ignore[valid-type]
     estimate_load: bool = Field(None, description="The bicycle law estimates the seat's load online.")
     proportional_gain: float = Field(None, ge=0.0, le=20.0, allow_inf_nan=False, description="Dimensionless.")
     q_variant: QVariantName = Field(None, description="Q(s) damping pair.")
@@ -145,7 +145,7 @@ class ConfigPatch(TuningFields):
         return {k: getattr(self, k) for k in self.model_fields_set if k != "force"}
 
 
-class SimPatch(BaseModel):
+class SimPatchBase(BaseModel):
     """Simulated-bike knobs, forwarded to SimBike.configure() at a tick boundary.
 
     Every knob SimBike takes is typed here with its range (server/api/sim_schemas.py): the flat
@@ -153,7 +153,7 @@ class SimPatch(BaseModel):
     rider_params are the parameters of `rider_profile` (without it: of the profile in force).
     """
 
-    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=profile_rule(None))  # type: ignore[misc]
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=profile_rule(None))
 
     rider_profile: RiderProfileName = Field(None, description="Simulated rider profile: an aim (hold, alternating_30deg, sine, "
                                             "chirp, step, recorded), an open-loop torque (torque_sine, torque_chirp), or slalom "
@@ -162,7 +162,7 @@ class SimPatch(BaseModel):
                                         "of the profile in force; a new profile without them: its defaults).")
 
     @model_validator(mode="after")
-    def _params_of_profile(self) -> SimPatch:
+    def _params_of_profile(self) -> SimPatchBase:
         check_profile(self.rider_profile, self.rider_params)
         return self
 
@@ -170,7 +170,8 @@ class SimPatch(BaseModel):
         return knobs_dict(self)
 
 
-SimPatch = create_model("SimPatch", __base__=SimPatch, **knob_fields())  # type: ignore[misc]  # every knob, typed
+SimPatch = create_model("SimPatch", __base__=SimPatchBase, **knob_fields())
+"""PATCH /api/sim's body: SimPatchBase with every knob as a typed field (built from sim_schemas' table)."""
 
 
 class SimOut(BaseModel):

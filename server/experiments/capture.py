@@ -10,9 +10,10 @@ directory per server start so that a restarted server never overwrites earlier c
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from server.loop.client import LoopClient
 from server.recording.capture import CaptureBuffer
@@ -36,7 +37,7 @@ class CaptureService:
     def __init__(self, loop: LoopClient, captures_dir: Path, seconds: float = 10.0, post_s: float = 1.0) -> None:
         self.loop = loop
         self.root = Path(captures_dir)
-        self.session_dir = self.root / datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+        self.session_dir = self.root / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
         self.post_s = post_s
         self.buffer = CaptureBuffer(
             loop.telemetry, seconds, 1.0 / loop.period_s, self.session_dir,
@@ -82,7 +83,7 @@ class CaptureService:
                 out.append({
                     "name": path.relative_to(self.root).as_posix(),
                     "bytes": st.st_size,
-                    "modified": datetime.fromtimestamp(st.st_mtime, timezone.utc).isoformat(timespec="seconds"),
+                    "modified": datetime.fromtimestamp(st.st_mtime, UTC).isoformat(timespec="seconds"),
                     "cause": stem[2] if len(stem) == 3 else None,
                 })
         return sorted(out, key=lambda c: (c["modified"], c["name"]), reverse=True)

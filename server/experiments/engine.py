@@ -20,7 +20,8 @@ from __future__ import annotations
 import json
 import threading
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from controller.conditions import ConditionSpec
 from server.errors import Conflict, Invalid

@@ -34,7 +34,8 @@ import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
@@ -229,9 +230,8 @@ class IdentificationManager:
         if sim is None and mass_kg is not None and not 0.0 <= mass_kg <= 40.0:
             raise Invalid("mass_kg must be within 0…40 kg")
         with self._lock:
-            if not batch:
-                if self.loop.safety_snapshot()["safe_state"]:
-                    raise Conflict({"message": "the loop is in the safe state; POST /api/reset first"})
+            if not batch and self.loop.safety_snapshot()["safe_state"]:
+                raise Conflict({"message": "the loop is in the safe state; POST /api/reset first"})
             base_sim = None
             if sim is not None:
                 from hwio.sim import apply_knobs

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import Future
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from server.supervised_pool import SupervisedPool, WorkerDeath, WorkerLost  # noqa: F401 - WorkerLost: the runners catch it from here
 from server.worker_exit import become_background_worker

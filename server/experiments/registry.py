@@ -24,9 +24,10 @@ import json
 import re
 import secrets
 import threading
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
-from typing import Any, Callable, Generic, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
+from collections.abc import Callable
 
 from server.errors import Busy
 
@@ -84,7 +85,7 @@ class RunRegistry(Generic[R]):
 
     def new_id(self) -> str:
         """A fresh id: the prefix, the UTC time to the second, 24 random bits."""
-        return f"{self.prefix}{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
+        return f"{self.prefix}{datetime.now(UTC):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
 
     def valid(self, run_id: str) -> bool:
         """True for an id of this kind's form (the only check an id gets before it names a path)."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import secrets
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ PAPER_OMEGA_C_HZ = 8.0
 """The paper's cut-off (its Section VI experiments)."""
 
 
-def add_parser(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = subparsers.add_parser("report", help="run conditions 1-3 in the simulator and compare with the paper")
     p.add_argument("--duration-s", type=float, default=12.0, help="simulated seconds per condition (first 2 s not analysed)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory (run data + comparison.png)")
@@ -77,7 +77,7 @@ def run_report(duration_s: float = 12.0, out: Path = DEFAULT_OUT, seed: int = 0,
     base, limits = initial_configs(Settings())
     specs = report_conditions(duration_s)
     conditions = [resolve(spec, base, limits, seed) for spec in specs]
-    run_id = f"{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
+    run_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-{secrets.token_hex(3)}"
     run = ExperimentRun(run_id=run_id, run_dir=Path(out) / run_id, specs=specs, kind="report", realtime=False,
                         force=True, request={"command": "powersteer report", "duration_s": duration_s, "seed": seed},
                         seed=seed, engine="batch")

@@ -18,7 +18,7 @@ import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
 from typing import Any
 
@@ -118,7 +118,7 @@ class ExperimentRun:
 
 
 def iso(t: float) -> str:
-    return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="seconds")
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="seconds")
 
 
 def files(run_dir: Path, status: str | None) -> dict[str, bool]:
@@ -137,7 +137,7 @@ _GIT: str | None = None
 
 def git_describe() -> str | None:
     """`git describe --always --dirty` of the source tree (None outside a checkout); cached."""
-    global _GIT
+    global _GIT  # noqa: PLW0603 - one value cached for the process's life
     if _GIT is None:
         try:
             out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parents[1],

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import io
 import math
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def heatmap_png(body: Mapping[str, Any], metric: str) -> bytes:

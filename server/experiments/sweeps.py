@@ -31,7 +31,8 @@ import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 from controller.conditions import ConditionSpec
 from hwio.sim import KNOB_NAMES
@@ -309,7 +310,7 @@ class SweepManager:
     @staticmethod
     def _row(index: int, knobs: dict[str, Any], cond: OfflineCondition, result: PointResult) -> dict[str, Any]:
         row: dict[str, Any] = {"point": index, **knobs, "stable": result.stable, "ran": result.metrics is not None,
-                               **{m: None for m in METRICS}, "safe_state_entered": None, "safe_state_cause": None}
+                               **dict.fromkeys(METRICS), "safe_state_entered": None, "safe_state_cause": None}
         if result.describe is not None:
             row["guard"] = result.describe
         if result.metrics is not None:

@@ -52,7 +52,8 @@ from contextlib import contextmanager
 from concurrent.futures import Future
 from multiprocessing.connection import Connection
 from multiprocessing.reduction import ForkingPickler
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
+from collections.abc import Callable
 
 from controller.assist import AssistConfig, AssistController
 from controller.identification_protocols import Limits
@@ -543,7 +544,7 @@ class LoopClient:
             for cb in list(self._subscribers):
                 try:
                     cb(kind, payload)
-                except Exception:  # noqa: BLE001 - a subscriber must not break the others
+                except Exception:
                     log.exception("subscriber failed")
 
     # --- commands ----------------------------------------------------------------------------
@@ -759,7 +760,7 @@ class LoopClient:
         fut = self._send(body, CHANGE_TIMEOUT_S, withdrawable=False)
         try:
             ack = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), CHANGE_TIMEOUT_S + ACK_GRACE_S)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise self._unanswered(body, fut, False, None) from None
         return self._estop_answer(self._checked(ack), sent)
 

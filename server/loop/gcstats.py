@@ -51,7 +51,7 @@ class GcPauses:
             self.slow[gen] += 1
             self.last_slow_t = time.time()
 
-    def install(self) -> "GcPauses":
+    def install(self) -> GcPauses:
         with self._lock:
             if not self._installed:
                 gc.callbacks.append(self._callback)

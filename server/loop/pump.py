@@ -93,7 +93,7 @@ class TelemetryPump:
                 if lost > 0:
                     sink.lost(lost, window.first_index)
                 sink.offer_rows(rows, window.first_index)
-            except Exception:  # noqa: BLE001 - a broken sink is dropped, the others go on
+            except Exception:
                 log.exception("telemetry sink failed; detached")
                 self.sink_errors += 1
                 self.detach(sink)

@@ -154,7 +154,7 @@ class SnapshotBlock:
                 length = int(self._head[1])
                 data = bytes(self._data[: max(0, min(length, self.capacity))])
                 if int(self._head[0]) == v1:
-                    return json.loads(data)  # type: ignore[no-any-return]
+                    return json.loads(data)
             if time.monotonic() > deadline:
                 break
             time.sleep(pause)
@@ -312,7 +312,7 @@ class LoopShm:
         self._views = [*views.values(), buf]
 
     @classmethod
-    def create(cls, layout: ShmLayout, period_s: float) -> "LoopShm":
+    def create(cls, layout: ShmLayout, period_s: float) -> LoopShm:
         """A new segment named after this process (so a later sweep knows whose it was)."""
         sweep_stale_segments()
         _, total = layout.offsets()
@@ -325,7 +325,7 @@ class LoopShm:
         return cls(path, layout, period_s, created=True)
 
     @classmethod
-    def attach(cls, name: str, layout: ShmLayout, period_s: float) -> "LoopShm":
+    def attach(cls, name: str, layout: ShmLayout, period_s: float) -> LoopShm:
         return cls(SHM_DIR / name, layout, period_s, created=False)
 
     @property

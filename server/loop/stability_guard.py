@@ -25,7 +25,8 @@ import threading
 from collections import OrderedDict
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from typing import Any, Callable, Hashable
+from typing import Any
+from collections.abc import Callable, Hashable
 
 from controller.assist import AssistConfig
 from controller.robustness import DEFAULT_ENVELOPE, FULL_SEARCH, GUARD_SEARCH, Envelope, RobustReport, SearchSettings, robust_stability

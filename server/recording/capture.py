@@ -34,7 +34,8 @@ from collections import deque
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
@@ -190,7 +191,7 @@ class CaptureBuffer:
                     self.errors.append(f"capture at t={trig.t_s} s ({trig.cause}): window overwritten before it was copied")
                 else:
                     self._write(trig, *window)
-            except Exception as exc:  # a failed save must not kill the worker
+            except Exception as exc:  # noqa: BLE001 - a failed save must not kill the worker
                 self.lost_count += 1
                 self.errors.append(f"capture at t={trig.t_s} s ({trig.cause}): {exc!r}")
             self._pending.popleft()

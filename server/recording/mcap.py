@@ -35,7 +35,8 @@ import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterable, Sequence
+from typing import IO, Any
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import zstandard
@@ -224,7 +225,7 @@ class McapSink:
             seq += 1
         self._seq = seq
 
-    def event(self, t_s: float, kind: str, cause: str, detail: str, wall_time_s: float) -> None:
+    def event(self, t_s: float | None, kind: str, cause: str, detail: str, wall_time_s: float) -> None:
         """Append one event (sample time `t_s`, s since run start; wall clock `wall_time_s`)."""
         t_s = math.nan if t_s is None else float(t_s)
         body = {"t_s": plain(t_s), "wall_time_s": plain(float(wall_time_s)), "kind": str(kind), "cause": str(cause), "detail": str(detail)}
@@ -356,7 +357,7 @@ def _read_stream(fh: IO[bytes], limit: int, out: McapRecording) -> None:
     channels: dict[int, Channel] = {}
     pending: list[tuple[Channel, Message]] = []
     fh.seek(0)
-    reader = StreamReader(_Prefix(fh, limit), validate_crcs=True)  # type: ignore[arg-type]
+    reader = StreamReader(_Prefix(fh, limit), validate_crcs=True)
     try:
         for record in reader.records:
             if isinstance(record, Channel):

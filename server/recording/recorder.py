@@ -36,7 +36,8 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from controller.telemetry import FIELDS
 from server.plain import plain
@@ -124,11 +125,11 @@ class Recorder:
         self.csv_path: Path | None = self.run_dir / CSV_NAME if write_csv else None
 
         # Loop-thread side: only these are touched by offer().
-        self._rows: deque[tuple[float, ...]] = deque()
+        self._rows: deque[Sequence[float | None]] = deque()
         self.overflow_count = 0
         self.rows_offered = 0
         self.rows_lost = 0
-        self._last_t_s = float("nan")
+        self._last_t_s: float | None = float("nan")
         self._closed = False
         # Other threads (events, configs) share a second deque: ("event"|"config", payload).
         self._side: deque[tuple[str, Any]] = deque()
@@ -282,7 +283,7 @@ class Recorder:
                 else:
                     self._stop.wait(self.poll_s)
             self._finish()
-        except BaseException as exc:  # reported via stats/close; the producer must not care
+        except BaseException as exc:  # noqa: BLE001 - reported via stats/close; the producer must not care
             self._error = exc
             self._abandon()
 
@@ -372,7 +373,7 @@ class Recorder:
             try:
                 if closer is not None:
                     closer()
-            except Exception:
+            except Exception:  # noqa: BLE001 - closing the rest matters more than why one closer failed
                 pass
 
 

@@ -98,7 +98,7 @@ def test_loop_under_load_smoke(tmp_path: Path) -> None:
         assert 0 <= estop["rows_not_the_applying_tick"] <= estop["count"]
     channel = figures["estop_channel"]  # the same through LoopClient directly, without HTTP
     assert channel["count"] == 3 and channel["request_to_applied_ms"]["n"] == 3
-    assert 0 < channel["request_to_applied_ms"]["min"] and channel["ticks_request_to_applied"]["min"] >= 0
+    assert channel["request_to_applied_ms"]["min"] > 0 and channel["ticks_request_to_applied"]["min"] >= 0
     assert channel["request_to_applied_ms"]["max"] <= channel["request_to_answer_ms"]["max"]
 
     for stopped in figures["server_stopped"]:

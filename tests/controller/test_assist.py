@@ -199,7 +199,7 @@ def test_small_retune_moves_nothing_even_with_transients_in_the_filters(new_fc: 
     config = AssistConfig(omega_c_hz=8.0, mode=AssistMode.OFF)
     controller = AssistController(config)
     rng = np.random.default_rng(5)
-    
+
     Ap, Bp, Cp, _ = plant_state_space(config.plant)
     Ad, Bd = zoh(Ap, Bp, config.dt_s)
     x = np.zeros(4)

@@ -163,7 +163,7 @@ def test_the_default_tuning_delivers_its_own_target_from_005_to_2_hz() -> None:
     assert match.within(1.0, 10.0), match
     assert match.felt_inertia_kgm2[0.5] == pytest.approx(DEFAULT_TARGET_INERTIA_KGM2, rel=0.05)
     assert DEFAULT_TARGET_DAMPING_NMS_PER_RAD > 0.3  # the loaded handlebar's damping, not C_R
-    assert DEFAULT_TARGET_INERTIA_KGM2 > 30 * TABLE_I_IDEAL.inertia_kgm2
+    assert 30 * TABLE_I_IDEAL.inertia_kgm2 < DEFAULT_TARGET_INERTIA_KGM2
 
 
 def test_felt_inertia_of_a_pure_mass_damper_is_its_mass_at_every_frequency() -> None:

@@ -17,7 +17,7 @@ from controller.assist import AssistConfig, AssistController, AssistMode
 from controller.conditions import custom_condition
 from controller.limiter import LimiterConfig
 from controller.telemetry import COLUMN
-from hwio.batch import RunSpec, Segment, run
+from hwio.batch import RunSpec, run
 from server.experiments.offline import resolve
 
 BICYCLE = AssistConfig(mode=AssistMode.BICYCLE)

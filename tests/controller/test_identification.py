@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import math
 import uuid
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any
+from collections.abc import Callable, Iterator, Mapping
 
 import can
 import numpy as np

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given, note
+from hypothesis import strategies as st
 
 from controller import limiter as limiter_module
 from controller.limiter import ST_LAST, TORQUE_LIMIT_CEILING_NM, LimiterConfig, TorqueLimiter, config_array
@@ -187,8 +189,6 @@ def test_cut_applies_zero_at_once_whatever_the_command(command: float) -> None:
 
 # --- properties: the limiter against its specification, under any input sequence ---------------
 
-from hypothesis import given, note
-from hypothesis import strategies as st
 
 WILD = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),

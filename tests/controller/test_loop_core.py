@@ -146,7 +146,7 @@ def test_a_fault_ramps_to_zero_within_the_ramp_time() -> None:
     bike, core = _assisting_core()
     start = abs(core.limiter.last_applied_nm)
     applied = []
-    for k in range(60):
+    for _k in range(60):
         s = bike.read()
         r = core.tick(_sample(s.t_s, Health.HW_FAULT, detail="drive over-temperature"), _inputs())
         bike.write(r.applied_nm)

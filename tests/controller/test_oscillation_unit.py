@@ -324,11 +324,11 @@ def test_a_single_step_a_riders_alternation_and_noise_do_not_trip() -> None:
     assert trip is None and monitor.longest_runs["bang_bang"] == 1
     rng = np.random.default_rng(22)
     noisy = OscillationMonitor()
-    for k in range(20_000):
+    for _k in range(20_000):
         torque = float(rng.normal(0.0, 0.15))  # below the 1 N·m threshold: the sensor noise a K_p 1 law passes on
         assert noisy.update(float(rng.normal(0.0, math.radians(0.1))), torque, bool(rng.random() < 0.3)) is OscillationReason.NONE
     at_limit = OscillationMonitor()  # held at +5 with single-tick dips, the bar trembling
-    for k in range(20_000):
+    for _k in range(20_000):
         dip = rng.random() < 0.05
         result = at_limit.update(float(rng.normal(0.0, math.radians(0.3))), 4.9 if dip else 5.0, not dip)
         assert result is OscillationReason.NONE

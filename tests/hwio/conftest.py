@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import weakref
-from typing import Iterator
+from collections.abc import Iterator
 
 import can
 import pytest
 
 
 @pytest.fixture(autouse=True)
-def buses_must_be_closed(monkeypatch: pytest.MonkeyPatch) -> Iterator[list["weakref.ref[can.BusABC]"]]:
+def buses_must_be_closed(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[weakref.ref[can.BusABC]]]:
     """Fail the test that leaves a python-can bus open (a leaked adapter handle on a real rig)."""
     opened: list[weakref.ref[can.BusABC]] = []
     original_init = can.BusABC.__init__

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import uuid
-from typing import Iterator
+from collections.abc import Iterator
 
 import can
 import pytest

@@ -22,13 +22,13 @@ from hwio.experiment import ConditionResult, TradeOffPoint, pareto_front, run_co
 DURATION_S = 12.0  # two full alternation cycles after the 2 s settle
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def condition(number: int, mode: str = "dob", omega_c_hz: float = 8.0) -> ConditionResult:
     """Condition `number`; condition 3 with the paper's law (`mode` at `omega_c_hz`) and a ±10 N·m clip."""
     return run_condition(number, duration_s=DURATION_S, mode=mode, omega_c_hz=omega_c_hz)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def limited(number: int) -> ConditionResult:
     """Condition `number` through the loop's TorqueLimiter (5 N·m, 200 N·m/s), condition 3 with the default tuning."""
     return run_condition(number, duration_s=DURATION_S, config=AssistConfig(), limits=LimiterConfig())

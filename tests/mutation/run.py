@@ -311,7 +311,7 @@ def read_results(result: ModuleResult, db_path: str, equivalents: list[dict[str,
     return result
 
 
-def _report_progress(name: str, db_path: str, result: "ModuleResult", every_s: float = 120.0) -> None:
+def _report_progress(name: str, db_path: str, result: ModuleResult, every_s: float = 120.0) -> None:
     """A line now and then while a module runs (a full run takes tens of minutes)."""
     import sqlite3
 

@@ -163,7 +163,7 @@ def test_browser_refusal_judges_the_origin_else_the_referer_else_nothing() -> No
     policy = _loopback_policy()
     assert policy.browser_refusal(None, None) is None and policy.browser_refusal(None, "") is None
     assert policy.browser_refusal("http://127.0.0.1:8000", "http://evil.example/") is None  # the Origin decides
-    assert "Origin 'http://evil.example' is not this server" == policy.browser_refusal("http://evil.example", None)
+    assert policy.browser_refusal("http://evil.example", None) == "Origin 'http://evil.example' is not this server"
     assert policy.browser_refusal(None, "http://localhost:8000/index.html?x=1") is None
     assert policy.browser_refusal(None, "http://evil.example/page") == "Referer 'http://evil.example' is not this server"
     assert policy.browser_refusal("null", None) is not None

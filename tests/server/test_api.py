@@ -70,7 +70,7 @@ def test_health_docs_and_openapi(sim_server: LiveServer) -> None:
 def test_config_round_trip(sim_server: LiveServer) -> None:
     c = sim_server.client
     cfg = c.get("/api/config").json()
-    assert CONFIG_KEYS <= set(cfg)
+    assert set(cfg) >= CONFIG_KEYS
     assert cfg["omega_c_hz"] == 8.0 and cfg["spring"] == "B" and cfg["assist_mode"] == "dob"  # as the fixture set it
     assert cfg["stable"] is False and cfg["forced_unstable"] is True  # refused by the envelope guard, forced
     # K_p = 0.5: with spring A and K_p·T̂_H (below) the sim runs this loop without a limit cycle; at
@@ -244,7 +244,7 @@ def test_sim_get_patch_and_422(sim_server: LiveServer) -> None:
 
 def test_state_body(sim_server: LiveServer) -> None:
     state = sim_server.client.get("/api/state").json()
-    assert STATE_KEYS <= set(state)
+    assert set(state) >= STATE_KEYS
     assert state["safe_state"] is False
     assert isinstance(state["t_s"], float) and state["t_s"] > 0
     assert state["speed_m_s"] == 0.0  # the standstill rig's wheel speed

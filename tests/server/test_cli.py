@@ -47,7 +47,7 @@ def test_every_serve_option_is_a_setting_by_its_own_name() -> None:
     settings are built from the dests by name): each is one, or one of the few read by hand."""
     dests = {a.dest for a in _serve_actions()}
     assert dests - SERVE_OPTIONS_NOT_SETTINGS <= set(Settings.model_fields), sorted(dests - SERVE_OPTIONS_NOT_SETTINGS - set(Settings.model_fields))
-    assert SERVE_OPTIONS_NOT_SETTINGS <= dests
+    assert dests >= SERVE_OPTIONS_NOT_SETTINGS
 
 
 def test_each_serve_option_reaches_the_settings(monkeypatch: pytest.MonkeyPatch) -> None:

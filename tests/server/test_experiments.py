@@ -117,7 +117,7 @@ def test_sequence_end_to_end_recording_beside_the_live_demo(exp_server: LiveServ
     assert _rows_equal(rec.rows, csv_rows) and _rows_equal(read_csv_rows(run_dir / "ticks.csv"), csv_rows)
     base, limits = live.app.state.loop.current_configs()
     offset = 0
-    for i, name in enumerate(["1", "2", "3"]):
+    for _i, name in enumerate(["1", "2", "3"]):
         law = {"assist_mode": "proportional", "proportional_gain": 1.0} if name == "3" else {}
         expected = run_condition(resolve(named_condition(name, duration_s=4.0, **law), base, limits, seed=0)).rows
         got = csv_rows[offset:offset + expected.shape[0]].copy()

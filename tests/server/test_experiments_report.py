@@ -65,7 +65,7 @@ P1, P2 = PAPER_RANGES_NM["1"], PAPER_RANGES_NM["2"]
 )
 def test_the_report_states_the_verdict_the_rule_gives(rows: list, verdicts: list[str]) -> None:
     text = format_report(_body(rows))
-    for (name, label, rng), verdict in zip(rows, verdicts):
+    for (_name, label, _rng), verdict in zip(rows, verdicts):
         assert _verdict_of(text, label).startswith(verdict), (label, _verdict_of(text, label))
     # and the other implementation of the same rules (the run summary's verdicts) agrees row by row
     summary_verdicts = verdicts_of([{"name": n, "rider_torque_range_nm": r} for n, _, r in rows])

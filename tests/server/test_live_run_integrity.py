@@ -191,5 +191,5 @@ def test_the_ground_knobs_that_did_nothing_are_refused(live: LiveServer) -> None
         r = c.patch("/api/sim", json=body, headers=auth)
         assert r.status_code == 422, (body, r.text)
         knob = next(iter(body["ground"])) if "ground" in body else "steering_axis_tilt_deg"
-        assert "unknown" in r.text and knob in r.text, r.text
+        assert knob in r.text and ("unknown" in r.text or "extra_forbidden" in r.text), r.text  # the schema's refusal names it
     assert c.get("/api/sim").json() == before

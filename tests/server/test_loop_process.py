@@ -15,7 +15,8 @@ import os
 import signal
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -396,7 +397,7 @@ def test_kill_9_of_the_server_leaves_no_loop_behind() -> None:
         assert alive(loop_pid)
         server.signal(signal.SIGKILL)
         wait_for(lambda: not alive(loop_pid), 5.0, "the orphaned loop process exits")
-        segments = [p for p in Path("/dev/shm").glob(f"powersteer-{server.proc.pid}-*")]
+        segments = list(Path("/dev/shm").glob(f"powersteer-{server.proc.pid}-*"))
         assert segments == []  # the loop unlinked the shared memory the dead server could not
     finally:
         server.stop()

@@ -21,7 +21,7 @@ SPIN_S = 0.0003
 
 def test_wait_hands_the_time_before_the_spin_to_idle_and_never_starts_early() -> None:
     pacer = ClockPacer(PERIOD_S, SPIN_S)
-    for k in range(20):
+    for _k in range(20):
         deadline = pacer.next_deadline
         offered: list[tuple[float, float, float]] = []  # (timeout, since, called): since = wait's start or idle's last return
         since = [time.perf_counter()]

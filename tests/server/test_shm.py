@@ -40,7 +40,7 @@ for i in range(n):
         shm.frames.append(float(i), i %% 2048, bytes([i %% 256] * 8), 0)
 shm.live[0] = n
 shm.close()
-""" % N_FIELDS
+""" % N_FIELDS  # noqa: UP031 - the writer's source is %-formatted (its own % are escaped as %%)
 
 
 def _expected_rows(first: int, n: int) -> np.ndarray:

@@ -310,7 +310,7 @@ def test_refusals_by_the_access_guard_are_403_before_any_route_runs() -> None:
     r = client.post("/api/heartbeat", headers={"Host": "evil.example"})
     assert r.status_code == 403 and "not this server" in r.json()["detail"]
     r = client.post("/api/heartbeat", headers={"Origin": "http://evil.example"})
-    assert r.status_code == 403 and "Origin 'http://evil.example' is not this server" == r.json()["detail"]
+    assert r.status_code == 403 and r.json()["detail"] == "Origin 'http://evil.example' is not this server"
     r = client.post("/api/heartbeat", headers={"Referer": "http://evil.example/page"})
     assert r.status_code == 403 and "Referer" in r.json()["detail"]
     assert r.headers["content-type"] == "application/json" and int(r.headers["content-length"]) == len(r.content)
@@ -326,7 +326,6 @@ def test_a_websocket_from_a_foreign_origin_or_host_is_closed_with_policy_violati
 
     client = _client(create_app(test_settings()))
     for headers in ({"Origin": "http://evil.example"}, {"Host": "evil.example"}):
-        with pytest.raises(WebSocketDisconnect) as closed:
-            with client.websocket_connect("/ws", headers=headers):
-                pass
+        with pytest.raises(WebSocketDisconnect) as closed, client.websocket_connect("/ws", headers=headers):
+            pass
         assert closed.value.code == 1008

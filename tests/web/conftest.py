@@ -15,7 +15,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
+from collections.abc import Iterator
 
 import httpx
 import pytest
@@ -80,7 +81,7 @@ class LiveServer:
     def auth(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
-    def start(self) -> "LiveServer":
+    def start(self) -> LiveServer:
         cmd = [sys.executable, "-m", "tests.web.serve", "--port", str(self.port), "--viser-port", str(self.viser_port),
                "--data-dir", str(self.data_dir)]
         if self.token:

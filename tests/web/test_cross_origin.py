@@ -71,7 +71,7 @@ def attacker_site(open_server: LiveServer) -> Iterator[str]:
     page = ATTACK.format(port=open_server.port, view_port=open_server.view_port, viser_version=viser.__version__).encode()
 
     class Handler(http.server.BaseHTTPRequestHandler):
-        def do_GET(self) -> None:  # noqa: N802 - the http.server API
+        def do_GET(self) -> None:
             self.send_response(200)
             self.send_header("content-type", "text/html")
             self.end_headers()

@@ -77,7 +77,7 @@ def test_the_bicycle_panel_closes_the_running_law_around_the_toddler_bike(page: 
     wait_for_plot(page, "toddler_ebike", api["modes"])
     drawn = int(page.get_attribute("#bike-plot", "data-series"))
     assert page.locator("#bike-plot path.bike-re").count() == drawn
-    visible = sum(1 for k in range(api["modes"]) if any(-25.0 <= row[k][0] for row in api["eigenvalues"]))
+    visible = sum(1 for k in range(api["modes"]) if any(row[k][0] >= -25.0 for row in api["eigenvalues"]))
     assert drawn == visible and 0 < drawn < api["modes"]  # the controller's fast filter modes lie far left
     note = page.text_content("#bike-note")
     assert f"{api['modes'] - drawn} faster modes" in note and "dob" in note and "12 kg" in note

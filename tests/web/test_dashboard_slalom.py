@@ -5,6 +5,8 @@ inputs are refused on the page with nothing sent, and a refused request is shown
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 from typing import Any
 
@@ -135,7 +137,8 @@ def test_course_duration_one_sweep_per_bike_and_speed(page: Any, live_server: Li
     posts = _sweep_posts(page)
     _run(page, "10", "5, 6", "")
     page.wait_for_selector("#sl-result.ok", timeout=240_000)
-    assert len(posts) == 2 * len(BIKES)
+    # one sweep per bike and speed; the server takes a few at once (503), so a body may be posted again
+    assert len({json.dumps(p.post_data_json, sort_keys=True) for p in posts}) == 2 * len(BIKES)
     durations = sorted({(b["grid"]["speed_m_s"][0], b["base"]["custom"]["duration_s"]) for b in (p.post_data_json for p in posts)})
     assert durations == [(5, 10.0), (6, 8.3)]  # (10 + 5·8 m)/v, to 0.1 s as slalom_study
     assert _painted(page) > 20_000
@@ -144,18 +147,19 @@ def test_course_duration_one_sweep_per_bike_and_speed(page: Any, live_server: Li
     assert len(ids) == 2 * len(BIKES)
     page.locator("#slalom-card").scroll_into_view_if_needed()
     page.locator("#slalom-card").screenshot(path=str(screenshots / "dashboard-slalom.png"))
-    assert unexpected_errors(page) == []
+    assert unexpected_errors(page, also_allowed=("/api/sweeps",)) == []  # the 503s of the run limit, retried
 
 
 def test_a_second_click_cancels(page: Any, live_server: LiveServer) -> None:
     reset_config(live_server)
     open_dashboard(page, live_server)
     _run(page, "10", "2, 3, 4, 5, 6", "")
-    page.wait_for_function("document.getElementById('sl-status').textContent.startsWith('running')", timeout=60_000)
+    # cancelled while its sweeps run, or while the rest of its plan waits for a place on the server
+    page.wait_for_function("/^(running|started)/.test(document.getElementById('sl-status').textContent)", timeout=60_000)
     page.click("#sl-run")
     page.wait_for_selector("#sl-result.refused", timeout=60_000)
     assert page.text_content("#sl-result").startswith("cancelled")
     ids = page.text_content("#sl-status").split(" · ")[0].split()[1:]
     assert ids and all(live_server.http.get(f"/api/sweeps/{i}").json()["status"] in {"cancelled", "done"} for i in ids)
     assert page.text_content("#sl-run") == "Run"
-    assert unexpected_errors(page) == []
+    assert unexpected_errors(page, also_allowed=("/api/sweeps",)) == []  # the 503s of the run limit, retried

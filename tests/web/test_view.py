@@ -112,7 +112,7 @@ def test_view_traffic_per_client_is_bounded(live_server: LiveServer) -> None:
             while time.perf_counter() < settle:  # initial scene/GUI burst
                 try:
                     await asyncio.wait_for(ws.recv(), timeout=0.2)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
             frames, largest = 0, 0
             t0 = time.perf_counter()
@@ -121,7 +121,7 @@ def test_view_traffic_per_client_is_bounded(live_server: LiveServer) -> None:
                     message = await asyncio.wait_for(ws.recv(), timeout=0.5)
                     frames += 1
                     largest = max(largest, len(message))
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     assert time.perf_counter() - t0 < 20.0, "no update from the view"
             return frames, largest
 

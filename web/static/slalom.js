@@ -87,8 +87,16 @@ async function startSlalom() {
     }
     for (const item of plan) {
       if (run.cancelled) break;
-      const r = await api("POST", "/api/sweeps", { base: slalomBase(item.bike, inp.load, item.speeds[0], item.duration),
-        grid: { speed_m_s: item.speeds } });
+      const body = { base: slalomBase(item.bike, inp.load, item.speeds[0], item.duration), grid: { speed_m_s: item.speeds } };
+      let r = await api("POST", "/api/sweeps", body);
+      // 503: the server runs a few sweeps at once (server/experiments/registry.py MAX_UNFINISHED); the
+      // rest of the plan waits for a place, started as the earlier sweeps end
+      while (r.status === 503 && !run.cancelled) {
+        $("sl-status").textContent = "started " + run.sweeps.length + " of " + plan.length + " sweeps; the next waits for one to end…";
+        await new Promise((res) => setTimeout(res, SLALOM_POLL_MS));
+        r = await api("POST", "/api/sweeps", body);
+      }
+      if (run.cancelled) break;
       if (!r.ok) {
         await cancelSlalom(run);  // the ones already started
         showResult("sl-result", "sweep refused (" + r.status + "): " + detailText(r.data), "refused");
