@@ -6,8 +6,8 @@ starts) goes under one root per session, removed when the session ends. A run us
 ≈ 200 directories in /tmp.
 
 Markers (pyproject.toml): `browser` is set here on every test that uses the `page` or `browser`
-fixture; `slow` is set by the modules whose tests take ten seconds or more (measured with
-`--durations`, which `make test` prints). `make test-fast` runs the rest.
+fixture; `slow` on each test of ten seconds or more (measured with `--durations`, which `make test`
+prints; tests/benchmarks, the benchmarks run whole, all of them). `make test-fast` runs the rest.
 
 A verdict must never depend on the machine's speed or load, nor on luck: no per-example
 deadline (Hypothesis' default 200 ms is a timing assertion), and derandomised, so every run
@@ -32,6 +32,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if {"page", "browser"} & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.browser)
+        if item.path.parent.name == "benchmarks":  # every benchmark run whole, with --smoke
+            item.add_marker(pytest.mark.slow)
 
 
 def pytest_sessionfinish(session: object, exitstatus: int) -> None:

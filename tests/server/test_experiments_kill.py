@@ -15,6 +15,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 from server.recording.csv_file import read_csv_rows
 from server.recording.mcap import read_mcap
@@ -78,6 +79,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_leaves_a_readable_recording(tmp_path: Path) -> None:
     data_dir = tmp_path / "data"
     proc, url = _serve(data_dir)

@@ -47,6 +47,7 @@ def _identify(live: LiveServer, body: dict[str, Any]) -> dict[str, Any]:
     return _final(live, r.headers["Location"])
 
 
+@pytest.mark.slow
 def test_identify_save_switch_verify(server: LiveServer) -> None:
     live, c = server, server.client
     sim_before = c.get("/api/sim").json()

@@ -123,6 +123,7 @@ def test_a_live_experiment_that_lost_telemetry_rows_fails_and_its_recording_says
     assert http.get("/api/config").json() == before  # and the configuration is back
 
 
+@pytest.mark.slow
 def test_a_live_identification_that_lost_telemetry_rows_fails_says_so_and_restores_an_edited_model(
         lossy: ServerProcess, tmp_path: Path) -> None:
     http = lossy.http

@@ -119,6 +119,7 @@ def _schemathesis() -> list[str]:
     return [exe]
 
 
+@pytest.mark.slow
 def test_schemathesis_finds_nothing(server: LiveServer, tmp_path: Path) -> None:
     config = tmp_path / "schemathesis.toml"
     config.write_text(CONFIG)

@@ -131,6 +131,7 @@ def test_fixed_duration_one_sweep_per_bike_draws_the_sweeps_numbers(page: Any, l
     assert unexpected_errors(page) == []
 
 
+@pytest.mark.slow
 def test_course_duration_one_sweep_per_bike_and_speed(page: Any, live_server: LiveServer, screenshots: Path) -> None:
     reset_config(live_server)
     open_dashboard(page, live_server)
@@ -150,6 +151,7 @@ def test_course_duration_one_sweep_per_bike_and_speed(page: Any, live_server: Li
     assert unexpected_errors(page, also_allowed=("/api/sweeps",)) == []  # the 503s of the run limit, retried
 
 
+@pytest.mark.slow
 def test_a_second_click_cancels(page: Any, live_server: LiveServer) -> None:
     reset_config(live_server)
     open_dashboard(page, live_server)

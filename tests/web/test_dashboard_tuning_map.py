@@ -7,6 +7,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from tests.web.conftest import LiveServer
 from tests.web.test_dashboard import open_dashboard, reset_config, unexpected_errors
 
@@ -23,6 +25,7 @@ def _painted(page: Any) -> int:
                   for (let i = 3; i < d.length; i += 4) if (d[i]) n++; return n; }"""))
 
 
+@pytest.mark.slow
 def test_the_map_colours_every_cell_and_a_click_proposes_it(page: Any, live_server: LiveServer, screenshots: Path) -> None:
     reset_config(live_server)
     open_dashboard(page, live_server)

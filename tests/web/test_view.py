@@ -48,6 +48,7 @@ def test_view_connects_and_values_change(page: Any, live_server: LiveServer, scr
     page.screenshot(path=str(screenshots / "view.png"))
 
 
+@pytest.mark.slow
 def test_view_controls_need_token_and_apply_through_the_loop(page: Any, live_server: LiveServer, screenshots: Path) -> None:
     live_server.http.patch("/api/config", json={"omega_c_hz": 3.0, "assist_mode": "dob"}, headers=live_server.auth)
     open_view(page, live_server)
