@@ -9,7 +9,7 @@ from fastapi import FastAPI
 from server.api import errors
 from server.api.responses import document_refusals
 from server.api.auth import MIN_TOKEN_CHARS, AccessPolicy, FailedAttempts, resolve_token, weak_token, writes_require_token
-from server.api.guard import AccessGuard, WriteAudit
+from server.api.middleware import HostOriginCheck, WriteAudit
 from server.api.lifespan import make_lifespan
 from server.api.routers import (
     analysis, captures, config, experiments, identification, parameter_sets, safety, sim, state, status, sweeps,
@@ -50,7 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     # Starlette runs the middleware added last first: the guard refuses before anything is audited.
     app.add_middleware(WriteAudit)
-    app.add_middleware(AccessGuard, policy=AccessPolicy.for_server(settings, settings.port))
+    app.add_middleware(HostOriginCheck, policy=AccessPolicy.for_server(settings, settings.port))
     for module in (config, sim, state, status, analysis, safety, experiments, sweeps, identification, captures, parameter_sets):
         app.include_router(module.router)
     app.include_router(dashboard_router)  # the page at / and its static files

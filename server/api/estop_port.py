@@ -339,7 +339,7 @@ class PortServer:
             cause = _cause(bytes(client.body))
         except ValueError as exc:
             return _Answer(400, {"detail": str(exc)}, cors)
-        # the same detail as the REST app's audit of its writes (server/api/guard.py WriteAudit)
+        # the same detail as the REST app's audit of its writes (server/api/middleware.py WriteAudit)
         audit = json.dumps({"client": client.peer, "token_sent": "authorization" in headers, "origin": origin,
                             "change": {"cause": cause}})
         status, doc = self._estop(cause, audit)

@@ -30,7 +30,7 @@ from server.experiments.registry import MAX_UNFINISHED
 REASONS: dict[int, str] = {
     400: "The body could not be parsed (not UTF-8, or not readable as JSON).",
     401: "A write without the valid token (`Authorization: Bearer`), when writes need one.",
-    403: "A foreign Host, or a write from a foreign Origin/Referer (server/api/guard.py).",
+    403: "A foreign Host, or a write from a foreign Origin/Referer (server/api/middleware.py).",
     404: "Not found here (no such run, set or file; no simulated bike).",
     409: "Valid, but not now, or refused by the stability guard (the body names the least-stable pole).",
     422: "Invalid: wrong type, out of range, unknown name or field (nothing changed).",

@@ -72,7 +72,7 @@ def run_report(duration_s: float = 12.0, out: Path = DEFAULT_OUT, seed: int = 0,
     from server.experiments.pooled import PooledRunner
     from server.experiments.runs import ExperimentRun, iso, software
     from server.loop.changes import config_dict
-    from server.loop.verdict import guard
+    from server.loop.verdict import judge
 
     base, limits = initial_configs(Settings())
     specs = report_conditions(duration_s)
@@ -82,7 +82,7 @@ def run_report(duration_s: float = 12.0, out: Path = DEFAULT_OUT, seed: int = 0,
                         force=True, request={"command": "powersteer report", "duration_s": duration_s, "seed": seed},
                         seed=seed, engine="batch")
     run.resolved = [c.as_dict() for c in conditions]
-    verdicts = [guard(c.config) for c in conditions]  # the rows are run whatever it says: the report shows it
+    verdicts = [judge(c.config) for c in conditions]  # the rows are run whatever it says: the report shows it
     metadata = {"run_id": run_id, "kind": "report", "engine": "batch", "conditions": [s.as_dict() for s in specs],
                 "request": run.request, "backend": "sim", "mass_is_label": False, "sample_hz": base.sample_hz,
                 "software": software(), "start_time_utc": iso(run.started_wall),

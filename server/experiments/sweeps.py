@@ -42,7 +42,7 @@ from server.experiments.pool import SimPool
 from server.experiments.registry import FINAL, RunRegistry, write_status
 from server.experiments.runs import iso, software
 from server.loop.changes import CONFIG_FIELDS, build_config
-from server.loop.verdict import guard
+from server.loop.verdict import judge
 from server.loop.client import LoopClient
 from server.recording.run_file import RunPart, write_run
 
@@ -261,7 +261,7 @@ class SweepManager:
             for cfg, indices in by_config.items():
                 known = self.loop.stability.known(cfg)
                 if known is None:
-                    jobs[self.pool.submit(guard, cfg)] = ("guard", cfg)
+                    jobs[self.pool.submit(judge, cfg)] = ("guard", cfg)
                 else:
                     verdict_of[cfg] = known
                     self._submit_points(sweep, conditions, indices, known, jobs)

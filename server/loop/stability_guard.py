@@ -1,6 +1,6 @@
 """The stability guard as a service: cached verdicts, computed in a worker process of its own.
 
-Every configuration change is judged by `server.loop.verdict.guard` (the free handlebar and a
+Every configuration change is judged by `server.loop.verdict.judge` (the free handlebar and a
 search over the bike's envelope: ≈ 380 small eigenvalue problems, 0.1 s on a quiet core and
 0.5 s on a busy one). Run in the server, that is Python holding the server's GIL for most of
 the time, so a tuning session (a slider sending a PATCH per step) slowed the e-stop, the view
@@ -31,7 +31,7 @@ from collections.abc import Callable, Hashable
 from controller.assist import AssistConfig
 from controller.robustness import DEFAULT_ENVELOPE, FULL_SEARCH, GUARD_SEARCH, Envelope, RobustReport, SearchSettings, robust_stability
 from server.errors import Busy
-from server.loop.verdict import GuardVerdict, guard, refusal
+from server.loop.verdict import GuardVerdict, judge, refusal
 from server.supervised_pool import SupervisedPool, WorkerDeath, WorkerLost
 from server.worker_exit import become_background_worker
 
@@ -92,7 +92,7 @@ class StabilityGuard:
 
     def verdict(self, cfg: AssistConfig, envelope: Envelope = DEFAULT_ENVELOPE) -> GuardVerdict:
         """The guard's verdict on `cfg` (cached); `Busy` if too much analysis is queued or the worker failed."""
-        return self._get(("guard", cfg, envelope), guard, cfg, envelope)
+        return self._get(("guard", cfg, envelope), judge, cfg, envelope)
 
     def check(self, cfg: AssistConfig, force: bool, what: str = "the discrete closed loop", **context: Any) -> GuardVerdict:
         """The verdict, or `Unstable` (the 409 detail of `changes.refusal`) unless `force`."""

@@ -7,7 +7,7 @@ the rider's arms or hands off, both springs, a sample of delay), and — for the
 law meant for the road — everywhere in the rolling envelope (`controller.rolling_robustness`:
 speed, load, arms, the load estimate's error, a sample of delay); otherwise `refusal` names the
 least-stable pole, and the envelope point where it was found, unless forced. `guard` is the
-analysis itself; server/loop/stability_guard.py serves it cached and off the server's GIL.
+analysis itself (`judge`); server/loop/stability_guard.py serves it cached and off the server's GIL.
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def refusal(verdict: GuardVerdict, sample_hz: float, what: str, **context: Any) 
     })
 
 
-def guard(cfg: AssistConfig, envelope: Envelope = DEFAULT_ENVELOPE) -> GuardVerdict:
+def judge(cfg: AssistConfig, envelope: Envelope = DEFAULT_ENVELOPE) -> GuardVerdict:
     """The guard's analysis (≈ 0.1 s with one BLAS thread; the bicycle law's rolling envelope ≈ 1 s
     more): the free handlebar, the envelope, and the rolling envelope for the bicycle law."""
     rolling = rolling_guard(cfg) if cfg.mode is AssistMode.BICYCLE else None

@@ -38,7 +38,7 @@ from server.errors import Invalid, NotAvailable, Unstable
 from server.api.routers.analysis import pole_report_dict
 from server.loop.changes import CONFIG_FIELDS, LAW_FIELDS, PARAMETER_SET, build_config, config_dict, resolved_changes
 from server.loop.stability_guard import StabilityGuard
-from server.loop.verdict import guard, pole_detail
+from server.loop.verdict import judge, pole_detail
 from server.parameter_store import plant_values, resolve_parameter_set, running_set_name, with_parameter_set
 
 check_stability = StabilityGuard(workers=0, cache_size=0).check
@@ -205,7 +205,7 @@ def test_the_default_configuration_passes_the_guard() -> None:
 
 
 def test_unstable_on_the_free_handlebar_is_refused_with_its_pole_unless_forced() -> None:
-    verdict = guard(UNSTABLE_FREE)
+    verdict = judge(UNSTABLE_FREE)
     assert not verdict.free.stable and not verdict.stable
     with pytest.raises(Unstable) as refused:
         check_stability(UNSTABLE_FREE, force=False, what="ω_c 25 Hz", request_id=7)
@@ -222,7 +222,7 @@ def test_unstable_on_the_free_handlebar_is_refused_with_its_pole_unless_forced()
 
 
 def test_unstable_in_the_envelope_only_is_refused_naming_the_point() -> None:
-    verdict = guard(UNSTABLE_ENVELOPE)
+    verdict = judge(UNSTABLE_ENVELOPE)
     assert verdict.free.stable and not verdict.robust.stable_everywhere and not verdict.stable
     with pytest.raises(Unstable) as refused:
         check_stability(UNSTABLE_ENVELOPE, force=False)
@@ -236,7 +236,7 @@ def test_unstable_in_the_envelope_only_is_refused_naming_the_point() -> None:
 
 
 def test_pole_bodies_are_the_reports_numbers() -> None:
-    report = guard(UNSTABLE_FREE).free
+    report = judge(UNSTABLE_FREE).free
     body = pole_report_dict(report, sample_hz=1000.0)
     assert body["poles"] == [[r, i] for r, i in report.poles] and body["stable"] is False
     assert body["max_abs"] == pytest.approx(_max_abs(report)) and body["max_abs"] > 1.0
@@ -336,7 +336,7 @@ def test_guard_verdicts_are_immutable() -> None:
     """The server caches verdicts and hands the same one to every caller (server.loop.stability_guard)."""
     import dataclasses
 
-    verdict = guard(BASE)
+    verdict = judge(BASE)
     with pytest.raises(dataclasses.FrozenInstanceError):
         verdict.free = verdict.free  # type: ignore[misc]
 
@@ -345,7 +345,7 @@ def test_the_bicycle_law_is_judged_on_the_rolling_bike_too() -> None:
     accepted = check_stability(replace(BASE, mode=AssistMode.BICYCLE), force=False)
     assert accepted.rolling is not None and accepted.rolling.stable_everywhere and accepted.stable
     assert "rolling envelope" in accepted.describe()
-    assert guard(BASE).rolling is None  # the standstill laws: the standstill guard as before
+    assert judge(BASE).rolling is None  # the standstill laws: the standstill guard as before
     feeding_the_load_back = replace(BASE, mode=AssistMode.BICYCLE, load_share=0.4)
     with pytest.raises(Unstable) as refused:
         check_stability(feeding_the_load_back, force=False)

@@ -16,7 +16,7 @@ import pytest
 from controller.assist import AssistConfig, AssistMode
 from server.errors import Busy, Unstable
 from server.loop import stability_guard as sg
-from server.loop.verdict import guard
+from server.loop.verdict import judge
 from server.worker_exit import WORKER_NICE
 from tests.server.conftest import start_server, test_settings
 from tests.server.processes import alive, wait_for
@@ -30,7 +30,7 @@ def test_in_process_verdicts_are_cached_and_equal_the_guard() -> None:
     first = service.verdict(STABLE)
     again = service.verdict(STABLE)
     assert again is first and service.computed == 1 and service.hits == 1
-    direct = guard(STABLE)
+    direct = judge(STABLE)
     assert first.stable == direct.stable and first.robust.worst.margin == direct.robust.worst.margin
     assert service.verdict(UNSTABLE).stable is False and service.computed == 2
     with pytest.raises(Unstable) as refused:
@@ -56,14 +56,14 @@ def test_cache_is_bounded_least_recently_used_first() -> None:
 def test_too_many_pending_analyses_are_refused_busy(monkeypatch: pytest.MonkeyPatch) -> None:
     release = threading.Event()
     entered = threading.Event()
-    real_guard = sg.guard
+    real_judge = sg.judge
 
-    def slow_guard(cfg: AssistConfig, envelope: Any) -> Any:
+    def slow_judge(cfg: AssistConfig, envelope: Any) -> Any:
         entered.set()
         release.wait(10.0)
-        return real_guard(cfg, envelope)
+        return real_judge(cfg, envelope)
 
-    monkeypatch.setattr(sg, "guard", slow_guard)
+    monkeypatch.setattr(sg, "judge", slow_judge)
     service = sg.StabilityGuard(workers=0, max_pending=1)
     results: list[Any] = []
     worker = threading.Thread(target=lambda: results.append(service.verdict(STABLE)))

@@ -22,7 +22,7 @@ from fastapi.testclient import TestClient
 from server.api import auth
 from server.api.app import create_app
 from server.api.auth import FailedAttempts
-from server.api.guard import MAX_BODY_BYTES
+from server.api.middleware import MAX_BODY_BYTES
 from tests.server.conftest import test_settings
 
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})

@@ -1,6 +1,6 @@
-"""Two ASGI middlewares of the REST app: the Host/Origin guard, and the audit of every accepted write.
+"""Two ASGI middlewares of the REST app: the Host/Origin check, and the audit of every accepted write.
 
-`AccessGuard` applies `server.api.auth.AccessPolicy` before any route runs: a Host that is not
+`HostOriginCheck` applies `server.api.auth.AccessPolicy` before any route runs: a Host that is not
 this server → 403 (also for websockets); a state-changing method whose Origin/Referer is not
 this server → 403. Nothing else is touched, so GET requests of the dashboard and scripts
 without an Origin pass as before.
@@ -43,7 +43,7 @@ async def _refuse(send: Send, scope: Scope, reason: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-class AccessGuard:
+class HostOriginCheck:
     """Refuses foreign Hosts, and writes (or websockets) from foreign origins (see the module docstring)."""
 
     def __init__(self, app: ASGIApp, policy: AccessPolicy) -> None:
