@@ -47,6 +47,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
+from typing_extensions import TypedDict
 
 from controller.bicycle_assist import (
     BS_BLEND,
@@ -323,6 +324,20 @@ class AssistOutput:
     rider_torque_est_nm: float
 
 
+class BicycleLawState(TypedDict):
+    """What the bicycle law knows at a tick (`AssistController.bicycle_state`; GET /api/status shows it)."""
+
+    blend: float
+    """0 the standstill law … 1 the bicycle law."""
+    load_kg: float
+    """The seat's load the law uses (estimated or configured), kg."""
+    load_known: bool
+    """The load estimate has converged (or the load is configured)."""
+    speed_m_s: float
+    observing: bool
+    """The observer has the inputs it needs (speed, roll, both angles)."""
+
+
 @dataclass(frozen=True)
 class PreparedConfig:
     """A configuration with its filters already discretised (see `AssistController.prepare`)."""
@@ -542,7 +557,7 @@ class AssistController:
         return self._bicycle
 
     @property
-    def bicycle_state(self) -> dict[str, float | bool]:
+    def bicycle_state(self) -> BicycleLawState:
         """What the bicycle law knows now: blend (0 the standstill law … 1 the bicycle law), the load it
         uses (kg) and whether it is known yet, the speed (m/s), whether its observer has its inputs."""
         st = self._bicycle_state

@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from controller.limiter import SAFE_RAMP_MAX_S, TORQUE_LIMIT_CEILING_NM
 from controller.assist import (
+    BicycleLawState,
     BICYCLE_DAMPING_RANGE_NMS_PER_RAD,
     BICYCLE_GAIN_RANGE,
     BICYCLE_LOW_HZ_RANGE,
@@ -32,6 +33,7 @@ from controller.parameter_sets import NAME_PATTERN
 from controller.qfilter import OMEGA_C_HZ_MAX, OMEGA_C_HZ_MIN, Q_DAMPING
 from server.api.names import ModeName, QVariantName, SpringName, SpringOrCustom, StandstillModeName
 from server.api.sim_schemas import RiderParamsIn, RiderProfileName, check_profile, knob_fields, knobs_dict, profile_rule
+from server.loop.status import MissedPeriods
 
 
 
@@ -291,8 +293,8 @@ class StatusOut(BaseModel):
     fault_counts: dict[str, int] = Field(description="Safe-state entries per cause since start.")
     nonfinite_resets: int
     saturated_ticks: int = Field(description="Ticks where the limiter changed the law's command.")
-    sim_missed_periods: dict[str, int] | None = Field(None, description="Simulated bike: periods the loop missed (overruns) and caught up, its ticks run late back to back (caught_up), and those of stalls beyond 4 periods (SensorGapPolicy.hold_s) that were skipped, lost to the bike's time (dropped).")
-    bicycle_law: dict[str, Any] | None = Field(None, description='With assist_mode "bicycle": blend (0 the standstill law … '
+    sim_missed_periods: MissedPeriods | None = Field(None, description="Simulated bike: periods the loop missed (overruns) and caught up, its ticks run late back to back (caught_up), and those of stalls beyond 4 periods (SensorGapPolicy.hold_s) that were skipped, lost to the bike's time (dropped).")
+    bicycle_law: BicycleLawState | None = Field(None, description='With assist_mode "bicycle": blend (0 the standstill law … '
                                                "1 the bicycle law), load_kg (the seat's load it uses: estimated or "
                                                "configured), speed_m_s, observing (its observer has the inputs it needs); "
                                                "null with another law.")

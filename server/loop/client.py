@@ -52,7 +52,7 @@ from contextlib import contextmanager
 from concurrent.futures import Future
 from multiprocessing.connection import Connection
 from multiprocessing.reduction import ForkingPickler
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 from collections.abc import Callable
 
 from controller.assist import AssistConfig, AssistController
@@ -66,6 +66,7 @@ from server.loop import messages as m
 from server.loop import shm as shm_words
 from server.loop.changes import build_config, config_dict
 from server.loop.stability_guard import StabilityGuard
+from server.loop.status import LoopStatus
 from server.loop.process import LoopOptions, LoopSpec
 from server.loop.scheduling import set_realtime
 from server.loop.shm import LoopShm
@@ -820,8 +821,9 @@ class LoopClient:
 
     # --- what the loop publishes -------------------------------------------------------------
 
-    def _loop_snapshot(self) -> dict[str, Any]:
-        return self._shm.snapshot.read() or {}
+    def _loop_snapshot(self) -> LoopStatus:
+        """What the loop process last published of itself (empty before its first publish)."""
+        return cast(LoopStatus, self._shm.snapshot.read() or {})  # the loop's own LoopStatus, through JSON
 
     def since_last_tick_s(self) -> float | None:
         """Wall time since the loop last finished a tick, s (None before the first)."""

@@ -28,6 +28,7 @@ from server.loop.gcstats import GcPauses
 from server.loop.shm import LoopShm
 from server.loop.pacing import catch_up_periods
 from server.loop.changes import config_dict
+from server.loop.status import LoopStatus, MissedPeriods
 from server.plain import plain
 
 PUBLISH_EVERY_TICKS = 50
@@ -254,7 +255,7 @@ class LoopEngine:
         except Exception as exc:  # noqa: BLE001 - a backend property must not stop the status
             counters = {"error": repr(exc)}
         cfg, lim = core.config, core.limits
-        self.shm.snapshot.write({
+        status: LoopStatus = {
             "pid": os.getpid(),
             # what this process runs, in GET /api/config's terms (the guard's verdict is the server's)
             "running_config": {k: v for k, v in config_dict(cfg, lim, stable=None, forced=False).items()
@@ -266,7 +267,7 @@ class LoopEngine:
             "gap_policy": dataclasses.asdict(core.gap_policy),
             "nonfinite_resets": core.nonfinite_resets,
             "saturated_ticks": core.saturated_ticks,
-            "sim_missed_periods": {"caught_up": self.caught_up_periods, "dropped": self.dropped_periods},
+            "sim_missed_periods": MissedPeriods(caught_up=self.caught_up_periods, dropped=self.dropped_periods),
             "bicycle_law": core.controller.bicycle_state if core.controller.bicycle_arrays is not None else None,
             "backend_counters": counters,
             "last_unusable_detail": self.last_unusable_detail,
@@ -277,7 +278,8 @@ class LoopEngine:
             "scheduling": self.scheduling,
             "gc": self.gc_pauses.snapshot() if self.gc_pauses is not None else None,
             "ticks": self._ticks,
-        })
+        }
+        self.shm.snapshot.write(dict(status))
         self._dirty = False
 
     def close(self) -> None:
