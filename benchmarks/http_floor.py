@@ -88,7 +88,7 @@ def measure(count: int = 200, pause_s: float = 0.02) -> dict[str, Any]:
     """`count` POSTs to a bare app in a fresh process; request written → answer read, ms."""
     import numpy as np
 
-    from benchmarks.serve_load import free_port
+    from server.process_sessions import free_port
 
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "benchmarks.http_floor", "--serve", str(port)], cwd=REPO,

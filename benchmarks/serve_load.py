@@ -13,6 +13,8 @@ and a read-only view of the loop's shared memory.
     live_mark       the loop's tick count, its monotonic time and the backend (sim) time of its
                     last sample, read from the shared memory's live words in one consistent read
 
+Its processes are started and ended with server/process_sessions.py (shared with the tests).
+
 Every clock here is CLOCK_MONOTONIC (time.monotonic() and time.perf_counter() on Linux), the same
 clock the loop process stamps its ticks, timing and acknowledgements with.
 """
@@ -20,7 +22,6 @@ clock the loop process stamps its ticks, timing and acknowledgements with.
 from __future__ import annotations
 
 import asyncio
-import ctypes
 import os
 import secrets
 import signal
@@ -39,17 +40,10 @@ import numpy as np
 from benchmarks.common import REPO
 from server.loop import shm as shm_words
 from server.loop.shm import SHM_DIR, SHM_PREFIX, LoopShm, ShmLayout
+from server.process_sessions import die_with_parent, end_session, free_port, process_state, reap
 
 PERIOD_S = 1e-3
 """The loop's nominal period at the shipped 1 kHz, s."""
-PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
-
-
-def free_port() -> int:
-    """An unused loopback TCP port."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def process_cpu_s(pid: int) -> float:
@@ -68,69 +62,6 @@ def process_memory_kib(pid: int) -> dict[str, int]:
     except (FileNotFoundError, ProcessLookupError):
         return {}
     return {key: int(line.split()[1]) for line in lines for key in ("VmRSS", "VmLck") if line.startswith(key + ":")}
-
-
-def _stat_fields(stat: Path) -> list[str] | None:
-    """The fields of a /proc/PID/stat after the command name (state, ppid, pgrp, session, …); None when gone."""
-    try:
-        return stat.read_text().rsplit(")", 1)[1].split()
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return None
-
-
-def process_state(pid: int) -> str | None:
-    """The /proc state letter of `pid` (R, S, Z, …), None when there is no such process."""
-    fields = _stat_fields(Path(f"/proc/{pid}/stat"))
-    return fields[0] if fields else None
-
-
-def session_pids(sid: int) -> list[int]:
-    """Live (not zombie) processes of session `sid`, from /proc."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        fields = _stat_fields(stat)
-        if fields and int(fields[3]) == sid and fields[0] != "Z":
-            pids.append(int(stat.parent.name))
-    return pids
-
-
-def end_session(sid: int, grace_s: float = 3.0) -> None:
-    """Let what is left of session `sid` end by itself, then SIGKILL the rest.
-
-    After its server, a pool worker exits within a second (server/worker_exit.py) and the
-    multiprocessing resource tracker then unlinks the server's semaphores. Killing the session at
-    once killed the tracker first: each SIGKILLed server left five `sem.mp-*` files in /dev/shm.
-    """
-    deadline = time.monotonic() + grace_s
-    while session_pids(sid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    try:
-        os.killpg(sid, signal.SIGKILL)  # e.g. a loop process the server left behind
-    except ProcessLookupError:
-        pass
-
-
-def become_subreaper() -> None:
-    """Orphans of our children (a SIGKILLed server's loop process) are re-parented to this process.
-
-    On this machine PID 1 does not reap orphans: without this, each loop process of a killed
-    server stays a zombie after it exits. Reap them with `reap(pid)`.
-    """
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1)
-
-
-def reap(pid: int) -> int | None:
-    """Collect `pid` if it is an exited child of ours (None: still running, or not ours)."""
-    try:
-        done, status = os.waitpid(pid, os.WNOHANG)
-    except ChildProcessError:
-        return None
-    return os.waitstatus_to_exitcode(status) if done else None
-
-
-def _die_with_parent() -> None:
-    """In the child: SIGTERM when the benchmark dies, so no server outlives an aborted run."""
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def live_mark(shm: LoopShm) -> dict[str, float]:
@@ -174,7 +105,7 @@ class ServerProcess:
                "--data-dir", str(data_dir), "--log-level", "warning", f"--token={self.token}", *self.serve_args]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=die_with_parent)
         self.http = httpx.Client(base_url=self.url, timeout=10.0, headers=self.headers)
         self.loop_pids: set[int] = set()
         self._shm: LoopShm | None = None
@@ -268,7 +199,7 @@ async def _view_client(url: str, stop: asyncio.Event, counts: list[int]) -> None
     import viser
     import websockets
 
-    from tests.web.conftest import viser_camera_message
+    from web.view import viser_camera_message
 
     async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None) as ws:  # type: ignore[list-item]
         await ws.send(viser_camera_message())  # as a browser does: only then viser counts the client (and builds its controls)

@@ -26,8 +26,9 @@ from typing import Any
 import httpx
 import numpy as np
 
-from benchmarks.serve_load import ServerProcess, process_state, reap
+from benchmarks.serve_load import ServerProcess
 from server.loop import shm as shm_words
+from server.process_sessions import process_state, reap
 
 POLL_S = 2e-4
 TIMEOUT_S = 5.0

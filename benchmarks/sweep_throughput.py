@@ -28,8 +28,9 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import Bar, finish, now_utc, parser
-from benchmarks.serve_load import ServerProcess, become_subreaper, process_cpu_s
+from benchmarks.serve_load import ServerProcess, process_cpu_s
 from server.experiments.runs import FINAL
+from server.process_sessions import become_subreaper
 
 
 def run_sweep(server: ServerProcess, duration_s: float, grid: dict[str, list[Any]], timeout_s: float = 600.0) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
     python benchmarks/view_traffic.py [--duration 10] [--clients 2] [--smoke] [--out FILE]
 
-Runs the real server (tests.web.serve: uvicorn + web.view, and the loop process on the sim backend
+Runs the real server (server.live_server: uvicorn + web.view, and the loop process on the sim backend
 paced at 1 kHz) in its own process on loopback ports, as deployed, then
 
 1. idle:        no view client, for DURATION — the loop's rate and overruns as a baseline;
@@ -49,7 +49,8 @@ import websockets
 import zstandard
 
 from benchmarks.common import Bar, finish, now_utc, parser
-from tests.web.conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer, viser_camera_message
+from server.live_server import CHROMIUM, LiveServer, launch_chromium
+from web.view import viser_camera_message
 
 BYTES_PER_CLIENT_LIMIT = 200_000.0
 """Bar: websocket bytes/s per connected view client with two clients, B/s."""
@@ -336,7 +337,7 @@ def browser_lag(
         t0 = now
 
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        b = launch_chromium(p)
         step("launch")
         try:
             page = b.new_page(viewport={"width": viewport[0], "height": viewport[1]})
@@ -443,7 +444,7 @@ def main() -> int:
         "clients": clients,
         "view": {"tick_hz": view.TICK_HZ, "scene_hz": view.SCENE_HZ, "chart_hz": view.CHART_HZ, "chart_buckets": DEFAULT_BUCKETS,
                  "chart_dtype": np.dtype(getattr(view, "CHART_DTYPE", np.float64)).name, "viser": viser.__version__},
-        "server": "tests.web.serve (server.api.app.create_app under uvicorn, sim backend paced at 1 kHz), own process, loopback",
+        "server": "server.live_server (server.api.app.create_app under uvicorn, sim backend paced at 1 kHz), own process, loopback",
         "browser": str(CHROMIUM) if CHROMIUM.exists() else None,
         "browser_viewport": list(viewport),
     }

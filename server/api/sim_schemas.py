@@ -5,7 +5,7 @@ dataclass checks (`SimConfig`, `GroundParams`, `SensorModel`, `RiderImpedance`, 
 and one (`RIDER_PARAMS`) of every rider profile's keyword parameters with the ranges of its
 factory (`hwio.rider`). From them: the models of PATCH /api/sim, of a condition's `sim` and
 `rider_params`, and the value types of a sweep's grid. A knob the table lacks is not accepted
-(tests/server/test_openapi_contract.py checks the table against hwio.sim, bound by bound).
+(tests/server/api/test_openapi_contract.py checks the table against hwio.sim, bound by bound).
 
 What a schema cannot say stays a 422 of the validation (the route's cross-field 422): the slalom
 rider needs speed_m_s > 0, the clamp (handlebar_held) needs speed_m_s = 0, a profile's parameters

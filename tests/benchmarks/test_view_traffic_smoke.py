@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tests.benchmarks.smoke import finite_positive
 from tests.benchmarks.smoke import run_smoke
-from tests.web.conftest import CHROMIUM
+from server.live_server import CHROMIUM
 
 
 def test_view_traffic_smoke_writes_figures_and_bars(tmp_path: Path) -> None:

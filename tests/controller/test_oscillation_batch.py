@@ -74,7 +74,7 @@ def _monitor_rows(run: batch.BatchRun) -> OscillationMonitor:
 
 @pytest.mark.parametrize(("omega_c_hz", "torque_limit_nm"), [(8.0, 4.0), (8.0, 4.5), (8.0, 5.0), (10.0, 4.0)])
 def test_the_stable_dobs_the_server_tests_run_do_not_trip(omega_c_hz: float, torque_limit_nm: float) -> None:
-    """The DOB with a 0.2 kg·m² felt bar (tests/server/test_api.py's ASSISTING, its limits 4–5 N·m,
+    """The DOB with a 0.2 kg·m² felt bar (tests/server/api/test_api.py's ASSISTING, its limits 4–5 N·m,
     and ω_c 10 Hz at 4 N·m) on the simulated demo's bike, switched on at rest: the stroke is assisted
     into one limit and braked into the other — the paper's DOB's first 0.5 s — and rings down below
     the limits: a chain of one reversal, where two trip."""

@@ -1,14 +1,14 @@
 """Real processes for fault tests: `powersteer serve` in its own session, and the socketcand emulator.
 
 Each is started in a session of its own (so a signal meant for it reaches nothing else) and ended
-by PID; `alive(pid)` tells whether a process (e.g. the server's loop process) still exists.
+by PID and session (server/process_sessions.py: `alive(pid)` tells whether a process, e.g. the
+server's loop process, still exists).
 """
 
 from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -18,24 +18,9 @@ from typing import Any
 
 import httpx
 
-from benchmarks.serve_load import end_session
+from server.process_sessions import end_session, free_port
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def alive(pid: int) -> bool:
-    """True while `pid` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return False
 
 
 def wait_for(predicate: Any, timeout_s: float, what: str, poll_s: float = 0.01) -> float:

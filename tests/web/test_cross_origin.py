@@ -21,7 +21,8 @@ from typing import Any
 import pytest
 
 from tests.server.processes import wait_for
-from tests.web.conftest import LiveServer, free_port, launch_chromium
+from server.live_server import LiveServer, launch_chromium
+from server.process_sessions import free_port
 
 ATTACK = """<!doctype html><html><body>
 <form id="f" method="POST" action="http://127.0.0.1:{port}/api/reset" target="sink"></form>

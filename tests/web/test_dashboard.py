@@ -11,8 +11,9 @@ import pytest
 
 from controller.assist import DEFAULT_OMEGA_C_HZ
 
-from tests.server.processes import alive, wait_for
-from tests.web.conftest import LiveServer
+from server.process_sessions import alive
+from tests.server.processes import wait_for
+from server.live_server import LiveServer
 
 # Console errors Chromium logs for HTTP statuses the page handles on purpose.
 EXPECTED_RESOURCE_ERRORS = ("/api/experiments",)

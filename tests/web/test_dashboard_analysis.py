@@ -12,7 +12,7 @@ import pytest
 
 from controller.assist import DEFAULT_OMEGA_C_HZ, DEFAULT_TARGET_DAMPING_NMS_PER_RAD, DEFAULT_TARGET_INERTIA_KGM2
 from controller.params import TABLE_I_IDEAL
-from tests.web.conftest import LiveServer
+from server.live_server import LiveServer
 from tests.web.test_dashboard import open_dashboard, reset_config, unexpected_errors
 
 DEFAULT_TUNING = {"omega_c_hz": DEFAULT_OMEGA_C_HZ, "target_inertia_kgm2": DEFAULT_TARGET_INERTIA_KGM2,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from tests.web.conftest import LiveServer
+from server.live_server import LiveServer
 from tests.web.test_dashboard import open_dashboard, reset_config, unexpected_errors
 
 

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from controller.assist import DEFAULT_TARGET_DAMPING_NMS_PER_RAD, DEFAULT_TARGET_INERTIA_KGM2
-from tests.web.conftest import LiveServer
+from server.live_server import LiveServer
 from tests.web.test_dashboard import open_dashboard, reset_config, unexpected_errors
 
 TABLE_I = {"k_nm_per_rad": 33.6805, "J_H_kgm2": 0.783815, "C_H_nms_per_rad": 0.340948, "f_H_nm": 0.269411,

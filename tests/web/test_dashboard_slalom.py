@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import LiveServer
+from server.live_server import LiveServer
 from tests.web.test_dashboard import open_dashboard, reset_config, unexpected_errors
 
 BIKES = ["unloaded", "loaded", "bicycle", "sensor"]

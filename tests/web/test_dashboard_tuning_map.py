@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import LiveServer
+from server.live_server import LiveServer
 from tests.web.test_dashboard import open_dashboard, reset_config, unexpected_errors
 
 OMEGAS, INERTIAS = [1, 2, 3, 4, 5], [0.2, 0.4, 0.6, 0.787]

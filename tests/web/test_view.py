@@ -7,7 +7,8 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import LiveServer, viser_camera_message
+from server.live_server import LiveServer
+from web.view import viser_camera_message
 
 
 def field(page: Any, label: str) -> Any:

@@ -9,7 +9,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from tests.web.conftest import free_port, viser_camera_message
+from server.process_sessions import free_port
+from web.view import viser_camera_message
 from tests.web.fake_source import FakeSource
 from web.controls import ViewChoices
 from web.view import LiveView

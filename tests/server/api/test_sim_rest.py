@@ -3,7 +3,7 @@ process: after a motion the bike is at rest (θ_H, θ_M at 0 rad and still), lat
 with its cause and 0 N·m at once; POST /api/reset leaves it with the bike still at rest while the
 rider holds 0°, and a rider whose aim moves steers the bar again (expected: the rider is not the
 assist). The token and Origin rules of every write, the audit, and the OpenAPI document. (404 on the
-CAN bike: tests/server/test_can_stale.py; the loop's side: tests/server/test_loop_engine.py.)"""
+CAN bike: tests/server/loop/test_can_stale.py; the loop's side: tests/server/loop/test_loop_engine.py.)"""
 
 from __future__ import annotations
 

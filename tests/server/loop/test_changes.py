@@ -188,7 +188,7 @@ def test_a_change_keeps_what_it_does_not_name() -> None:
 # --- the stability guard ---------------------------------------------------------------------
 
 UNSTABLE_FREE = replace(BASE, omega_c_hz=25.0, mode=AssistMode.DOB)
-"""Unstable on the free handlebar (tests/server/test_api.py: the 409 of ω_c 25 Hz)."""
+"""Unstable on the free handlebar (tests/server/api/test_api.py: the 409 of ω_c 25 Hz)."""
 UNSTABLE_ENVELOPE = replace(BASE, omega_c_hz=8.0, mode=AssistMode.DOB, target_inertia_kgm2=TABLE_I_IDEAL.inertia_kgm2,
                             target_damping_nms_per_rad=TABLE_I_IDEAL.viscous_nms_per_rad).with_spring("B")
 """The paper's DOB at 8 Hz: stable on the free handlebar, unstable in the bike's envelope."""

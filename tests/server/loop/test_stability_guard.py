@@ -19,7 +19,8 @@ from server.loop import stability_guard as sg
 from server.loop.verdict import judge
 from server.worker_exit import WORKER_NICE
 from tests.server.conftest import start_server, test_settings
-from tests.server.processes import alive, wait_for
+from server.process_sessions import alive
+from tests.server.processes import wait_for
 
 STABLE = AssistConfig()
 UNSTABLE = AssistConfig(omega_c_hz=8.0).with_paper_target()  # the paper's DOB: unstable on the empty seat

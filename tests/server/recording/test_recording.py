@@ -24,9 +24,9 @@ from server.recording.capture import CaptureBuffer
 from server.recording.csv_file import export_csv, read_csv_rows
 from server.recording.mcap import CONFIG_TOPIC, EVENT_TOPIC, TICK_TOPIC, read_mcap, read_mcap_rows
 from server.recording.recorder import Recorder, RecorderError
-from tests.server.processes import alive
+from server.process_sessions import alive
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 # Shared by this process and the killed child: the i-th row is a pure function of i, with
 # awkward floats (1/3, tiny, negative zero, NaN = absent sensor).

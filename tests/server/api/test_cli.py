@@ -19,7 +19,7 @@ from controller.assist import DEFAULT_OMEGA_C_HZ
 from server.api.settings import Settings
 from server.cli import SERVE_OPTIONS_NOT_SETTINGS, build_parser, serve_settings
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _free_port() -> int:

@@ -37,7 +37,7 @@ FINAL = ("done", "failed", "cancelled", "interrupted")
 
 BIKE2 = {"k_nm_per_rad": 25, "J_H_kgm2": 0.65, "C_H_nms_per_rad": 0.3, "f_H_nm": 0.2,
          "J_M_kgm2": 0.0035, "C_M_nms_per_rad": 0.003, "f_M_nm": 0.08}
-"""A bike of its own (as tests/server/test_parameter_sets_api.py)."""
+"""A bike of its own (as tests/server/api/test_parameter_sets_api.py)."""
 SPRING_A_PUBLISHED = 16.0711
 
 

@@ -17,7 +17,8 @@ import httpx
 import pytest
 
 from tests.server.conftest import LiveServer, start_server, test_settings
-from tests.server.processes import ServerProcess, alive, wait_for
+from server.process_sessions import alive
+from tests.server.processes import ServerProcess, wait_for
 
 TOKEN = "estop-port-test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

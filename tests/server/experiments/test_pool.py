@@ -12,7 +12,8 @@ import pytest
 
 from server.experiments.pool import SimPool, WorkerLost
 from server.worker_exit import WORKER_NICE
-from tests.server.processes import alive, wait_for
+from server.process_sessions import alive
+from tests.server.processes import wait_for
 
 
 def test_workers_run_below_the_server_and_end_with_close() -> None:

@@ -14,7 +14,8 @@ from typing import Any
 import pytest
 
 from tests.server.conftest import LiveServer, start_server, test_settings
-from tests.server.processes import alive, wait_for
+from server.process_sessions import alive
+from tests.server.processes import wait_for
 
 TOKEN = "worker-deaths-token"
 

@@ -18,7 +18,7 @@ Configured, and why:
 - the failed-token throttle answers the 4th wrong token of a client with 429 after a delay (by
   design, README "Access"; documented on every write): schemathesis' `ignored_auth` check sends
   many wrong tokens and expects 401/403, so this server's throttle counts none as beyond the free
-  ones (tests/server/test_auth.py tests the throttle).
+  ones (tests/server/api/test_auth.py tests the throttle).
 - POST /api/experiments: the coverage phase sends its negative cases only (every constraint broken:
   each must be refused); its positive cases come from the fuzzing phase. The coverage phase's
   positive cases are every boundary value of every field, ≈ 770 accepted or cross-field-refused
@@ -26,7 +26,7 @@ Configured, and why:
   (0.1–2 s): minutes. The same sub-schemas are fuzzed with their positive coverage where they are
   cheap — the simulated bike's knobs and rider parameters in PATCH /api/sim, the law fields in
   PATCH /api/config, a condition as a sweep's base (POST /api/sweeps) — and
-  tests/server/test_experiments.py sends schema-valid boundary requests.
+  tests/server/experiments/test_experiments.py sends schema-valid boundary requests.
 - the stateful phase follows the schema's own links only (none are declared): links inferred
   from the Location of a started run lead to its downloads, which a run cancelled before its first
   condition ended does not have (404, documented).
@@ -317,5 +317,5 @@ def test_patch_sim_knobs_are_typed(server: LiveServer, spec: dict) -> None:
                                               "ground": before["ground"]}, headers=server.auth())
 
 
-if __name__ == "__main__":  # pragma: no cover - `python tests/server/test_openapi_contract.py` runs the fuzz alone
+if __name__ == "__main__":  # pragma: no cover - `python tests/server/api/test_openapi_contract.py` runs the fuzz alone
     sys.exit(pytest.main([__file__, "-k", "schemathesis", "-q"]))

@@ -7,7 +7,6 @@ import contextlib
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,20 +16,15 @@ import httpx
 import numpy as np
 import pytest
 
+from server.process_sessions import alive, free_port
 from server.recording.csv_file import read_csv_rows
 from server.recording.mcap import read_mcap
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _serve(data_dir: Path) -> tuple[subprocess.Popen[str], str]:
-    port = _free_port()
+    port = free_port()
     exe = shutil.which("powersteer")
     cmd = [exe] if exe else [sys.executable, "-m", "server.cli"]
     proc = subprocess.Popen(
@@ -70,15 +64,6 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
-    """Running (a zombie, or a pid gone, is not)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 @pytest.mark.slow
 def test_sigkill_mid_run_leaves_a_readable_recording(tmp_path: Path) -> None:
     data_dir = tmp_path / "data"
@@ -101,7 +86,7 @@ def test_sigkill_mid_run_leaves_a_readable_recording(tmp_path: Path) -> None:
         proc.wait(10)
     # none of them outlives the killed server (each watches its parent)
     deadline = time.monotonic() + 15.0
-    while (left := [pid for pid in children if _alive(pid)]):
+    while (left := [pid for pid in children if alive(pid)]):
         assert time.monotonic() < deadline, f"processes of the killed server still running: {left}"
         time.sleep(0.1)
     rec = read_mcap(data_dir / run_id / "run.mcap")

@@ -25,7 +25,7 @@ from server.recording.mcap import read_mcap
 from tests.server.conftest import LiveServer, start_server, test_settings
 
 TOKEN = "exp-token"
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture(scope="module")

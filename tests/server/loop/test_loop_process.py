@@ -29,7 +29,8 @@ from server.loop.client import LoopClient
 from server.loop.process import LoopOptions
 from tests.server.conftest import start_server, test_settings
 from tests.server.fake_backends import FAKE, HARDWARE, SLOW_SIM
-from tests.server.processes import ServerProcess, alive, wait_for
+from server.process_sessions import alive
+from tests.server.processes import ServerProcess, wait_for
 
 PERIOD_S = 1e-3
 

@@ -1,5 +1,5 @@
 """server/api/auth.py as pure functions: who must send the token, the token comparison, and the
-Host/Origin policy case by case (the live-server side is tests/server/test_access.py)."""
+Host/Origin policy case by case (the live-server side is tests/server/api/test_access.py)."""
 
 from __future__ import annotations
 
