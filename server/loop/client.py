@@ -236,6 +236,9 @@ class LoopClient:
         self._seq = itertools.count(1)
         self._alive = False
         self._stopping = False
+        self._restart_lock = threading.Lock()
+        """Held while a reset replaces a dead loop process: two at once started two loop processes,
+        two controllers writing one ring and commanding one drive (found by the fault campaign)."""
         self.restarts = 0
         self._instance = 0
         self._ready: m.Ready | None = None
@@ -779,12 +782,16 @@ class LoopClient:
         """
         self._last_client_heartbeat = time.monotonic()  # a reset counts as a heartbeat
         if not self._alive and not self._stopping:
-            self.restarts += 1
-            why = (self._exit or {}).get("how", "it had stopped")
-            self._spawn(f"loop process restarted by {who} after it ended ({why}); reset again to assist")
-            self.events.add("loop_restarted", who, f"restart {self.restarts}: new loop process {self.pid}, latched")
-            self._wait_ticks(2)
-            return self.safety_snapshot()
+            with self._restart_lock:
+                # every reset sent while the loop was dead asks for one new process, latched: the
+                # first starts it, the others it overtook find it running and clear nothing
+                if not self._alive and not self._stopping:
+                    self.restarts += 1
+                    why = (self._exit or {}).get("how", "it had stopped")
+                    self._spawn(f"loop process restarted by {who} after it ended ({why}); reset again to assist")
+                    self.events.add("loop_restarted", who, f"restart {self.restarts}: new loop process {self.pid}, latched")
+                    self._wait_ticks(2)
+                return self.safety_snapshot()
         ack = self._submit(m.Reset(who))
         self._wait_ticks(2, after=ack.tick)
         return self.safety_snapshot()
