@@ -99,15 +99,19 @@ class SocketcandServerBus(can.BusABC):
     def _transmit(self, msg: can.Message) -> None:
         assert self._client is not None
         stamp = msg.timestamp or time.time()
-        text = f"< frame {msg.arbitration_id:03X} {stamp:.6f} {bytes(msg.data).hex().upper()} >"
+        if msg.is_error_frame:  # socketcand's error message (python-can's client makes it an error frame)
+            text = f"< error {msg.arbitration_id:08X} {stamp:.6f} >"
+        else:
+            text = f"< frame {msg.arbitration_id:03X} {stamp:.6f} {bytes(msg.data).hex().upper()} >"
         try:
             self._client.sendall(text.encode("ascii"))
         except OSError:
             self._drop_client()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._latest_by_id[msg.arbitration_id] = msg
-        self._latest_by_id.move_to_end(msg.arbitration_id)
+        if not msg.is_error_frame:  # an error is news, not state: a client joining later is not sent it
+            self._latest_by_id[msg.arbitration_id] = msg
+            self._latest_by_id.move_to_end(msg.arbitration_id)
         if self._client is None:
             return  # the next client gets the latest of each ID after its handshake
         if time.monotonic() < self._quiet_until:
