@@ -20,6 +20,9 @@ numpy arrays raw (uncompressed) after the zstd-compressed msgpack, so each chart
 (x + series) × 2·`n_buckets` × 4 bytes — 8 arrays × 400 points × 4 B = 12.8 kB per frame
 for the three charts, 128 kB/s at 10 Hz — plus ≈ 15 kB/s of scene/readout updates at
 SCENE_HZ. viser coalesces superseded updates of the same property for a slow client.
+
+`viser_camera_message()` is the first message a browser sends on the view's websocket (the camera);
+a raw websocket client standing for a browser tab sends it too.
 """
 
 from __future__ import annotations
@@ -388,3 +391,21 @@ def start_view(source: Any, *, host: str, port: int, choices: ViewChoices, token
     """Start the live view of `source` on host:port; `.port` is where it listens, `.stop()` ends it."""
     return LiveView(source, host=host, port=port, choices=choices, token_required=token_required,
                     token_check=token_check, access_check=access_check)
+
+
+def viser_camera_message() -> bytes:
+    """What a browser sends first on the view's websocket: its camera (a viser `ViewerCameraMessage`).
+
+    viser counts a client as connected (get_clients, on_client_connect, per-client controls) only
+    after this message, so a raw websocket client that stands for a browser tab must send it: the
+    view's tests (tests/web) and the benchmarks' view clients (benchmarks/serve_load.py,
+    benchmarks/view_traffic.py) do.
+    """
+    import msgspec
+    from viser._messages import ViewerCameraMessage
+
+    message = ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(1.6, 1.3, 1.2), fov=1.0, near=0.01, far=100.0,
+        image_height=900, image_width=1280, look_at=(0.0, 0.0, 0.55), up_direction=(0.0, 0.0, 1.0),
+    )
+    return msgspec.msgpack.encode(message.as_serializable_dict())
