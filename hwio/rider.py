@@ -296,7 +296,9 @@ def recorded_profile(path: str) -> Profile:
     with file.open(newline="") as handle:
         reader = csv.DictReader(handle)
         if reader.fieldnames is None or not {"t_s", "theta_deg"} <= set(reader.fieldnames):
-            raise ValueError(f"{file}: CSV needs the columns t_s and theta_deg, got {reader.fieldnames}")
+            # the header is not echoed: the path is a client's, and the first line of any file the
+            # server can read (a key, a password hash) would come back in the refusal
+            raise ValueError(f"{file}: not a recorded profile (a CSV whose header names the columns t_s and theta_deg)")
         for line, row in enumerate(reader, start=2):
             t = _finite(f"{file}:{line} t_s", row["t_s"])
             if times and t <= times[-1]:

@@ -222,6 +222,11 @@ def test_recorded_profile_from_csv(tmp_path) -> None:  # type: ignore[no-untyped
     bad.write_text("time,angle\n0,0\n")
     with pytest.raises(ValueError, match="t_s and theta_deg"):
         SimBike(rider_profile="recorded", rider_params={"path": str(bad)})
+    secret = tmp_path / "shadow"  # any file the server can read, named by a client
+    secret.write_text("root:$6$saltsalt$hashhashhash:19000:0:99999:7:::\n")
+    with pytest.raises(ValueError, match="not a recorded profile") as refused:
+        SimBike(rider_profile="recorded", rider_params={"path": str(secret)})
+    assert "hashhash" not in str(refused.value) and "root:" not in str(refused.value)  # its first line is not echoed
 
 
 def test_non_finite_command_is_taken_as_zero_and_counted() -> None:

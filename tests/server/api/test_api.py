@@ -6,6 +6,7 @@ import math
 import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -459,3 +460,20 @@ def test_blas_pools_are_capped_while_serving(sim_server: LiveServer) -> None:
     assert blas, "numpy's BLAS should be visible to threadpoolctl"
     # settings.blas_threads defaults to 1: small matrices, no spinning worker threads on the loop's cores
     assert all(pool["num_threads"] == 1 for pool in blas)
+
+
+def test_a_recorded_profile_path_to_any_file_is_refused_without_its_contents(sim_server: LiveServer, tmp_path: Path) -> None:
+    """A client names the recorded profile's file; one that is not a profile (a key, a password hash:
+    any file the server can read) is a 422 that echoes none of it, and nothing changes."""
+    c = sim_server.client
+    secret = tmp_path / "not-a-profile"
+    secret.write_text("root:$6$saltsalt$hashhashhash:19000:0:99999:7:::\nsecond line\n")
+    before = c.get("/api/sim").json()
+    r = c.patch("/api/sim", json={"rider_profile": "recorded", "rider_params": {"path": str(secret)}})
+    assert r.status_code == 422, r.text
+    assert "hashhash" not in r.text and "root:" not in r.text and "second line" not in r.text
+    assert c.get("/api/sim").json() == before
+    custom = {"custom": {"mass_kg": 1.0, "assist_mode": "off", "rider_profile": "recorded", "rider_params": {"path": str(secret)}}}
+    r = c.post("/api/experiments", json=custom)  # a condition names one too
+    assert r.status_code == 422, r.text
+    assert "hashhash" not in r.text and "root:" not in r.text and "second line" not in r.text
