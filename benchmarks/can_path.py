@@ -55,7 +55,8 @@ import numpy as np
 
 from benchmarks.can_analysis import align, counts_over, dist_us, gap_episodes, measured_bus_load, newest_stamp_before
 from benchmarks.common import REPO, Bar, finish, now_utc, parser
-from benchmarks.serve_load import LoadSpec, ServerProcess, offered_load
+from benchmarks.serve_load import LoadSpec, offered_load
+from server.process_sessions import ServerProcess
 from hwio.can_backend import CanBike
 from hwio.frames import bus_load, load_database, nominal_frame_bits, worst_case_frame_bits
 from server.loop.shm import FRAME_TX, LoopShm

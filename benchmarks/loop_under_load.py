@@ -69,7 +69,8 @@ from benchmarks import http_floor
 from benchmarks.pacing_probe import PERIOD_S, summarise
 from controller.loop import SensorGapPolicy
 from server.loop.pacing import catch_up_periods
-from benchmarks.serve_load import LoadSpec, ServerProcess, live_mark, offered_load, sim_over_wall
+from benchmarks.serve_load import LoadSpec, live_mark, offered_load, sim_over_wall
+from server.process_sessions import ServerProcess
 from server.process_sessions import become_subreaper
 
 VARIANTS = ("default", "no_rt", "loop_cpu", "no_lock_memory", "loop_gc_off", "loop_gc_on")

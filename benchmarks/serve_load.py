@@ -1,8 +1,7 @@
-"""What the server benchmarks share: `powersteer serve` in a process of its own, the benchmark load,
-and a read-only view of the loop's shared memory.
+"""What the server benchmarks share: the benchmark load and a read-only view of the loop's shared
+memory; `powersteer serve` in a process of its own is server.process_sessions.ServerProcess (the
+fault campaign's too).
 
-    ServerProcess   `python -m server.cli serve …` on loopback ports, in its own session (so a
-                    signal meant for it reaches nothing else), ended by PID and session
     offered_load    the benchmark load (issue 11): `view_clients` websocket clients on the live
                     view (each announces a camera, as a browser does, and then only reads) and
                     `rate` requests/s on an open-loop schedule — in every 5: GET /api/state,
@@ -13,7 +12,8 @@ and a read-only view of the loop's shared memory.
     live_mark       the loop's tick count, its monotonic time and the backend (sim) time of its
                     last sample, read from the shared memory's live words in one consistent read
 
-Its processes are started and ended with server/process_sessions.py (shared with the tests).
+Its processes are started and ended with server/process_sessions.py (shared with the tests and the
+fault campaign).
 
 Every clock here is CLOCK_MONOTONIC (time.monotonic() and time.perf_counter() on Linux), the same
 clock the loop process stamps its ticks, timing and acknowledgements with.
@@ -23,11 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import secrets
-import signal
-import socket
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,12 +32,10 @@ from collections.abc import Awaitable, Callable
 import httpx
 import numpy as np
 
-from benchmarks.common import REPO
 from server.loop import shm as shm_words
-from server.loop.shm import SHM_DIR, SHM_PREFIX, LoopShm, ShmLayout
-from server.process_sessions import die_with_parent, end_session, free_port, process_state, reap
+from server.loop.shm import LoopShm
+from server.process_sessions import ServerProcess
 
-PERIOD_S = 1e-3
 """The loop's nominal period at the shipped 1 kHz, s."""
 
 
@@ -79,117 +72,6 @@ def sim_over_wall(first: dict[str, float], last: dict[str, float]) -> float | No
     """Simulated time advanced / wall time elapsed between two live marks (None if no time passed)."""
     wall = last["mono_s"] - first["mono_s"]
     return (last["sample_t_s"] - first["sample_t_s"]) / wall if wall > 0 else None
-
-
-class ServerProcess:
-    """`python -m server.cli serve` on loopback ports in a session of its own, with a token.
-
-    Writes carry the token (`headers`): the CAN backend requires one even on loopback.
-
-    Args:
-        serve_args: extra `serve` options (e.g. ["--no-rt"]).
-        data_dir: its --data-dir (also where its log goes).
-        view: run the live view on a free port (False: --viser-port 0).
-        start_timeout_s: how long start-up may take (this 2-core machine, busy: ~15 s).
-    """
-
-    def __init__(self, serve_args: list[str], data_dir: Path, view: bool = True, start_timeout_s: float = 120.0) -> None:
-        self.serve_args = list(serve_args)
-        self.port = free_port()
-        self.view_port = free_port() if view else None
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.token = secrets.token_urlsafe(16)
-        self.headers = {"Authorization": f"Bearer {self.token}"}
-        self.log_path = data_dir / "server.log"
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--viser-port", str(self.view_port or 0), "--estop-port", "0",
-               "--data-dir", str(data_dir), "--log-level", "warning", f"--token={self.token}", *self.serve_args]
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
-                                     preexec_fn=die_with_parent)
-        self.http = httpx.Client(base_url=self.url, timeout=10.0, headers=self.headers)
-        self.loop_pids: set[int] = set()
-        self._shm: LoopShm | None = None
-        try:
-            self._wait_ready(start_timeout_s)
-        except BaseException:
-            self.stop()
-            raise
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def _wait_ready(self, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}): {self.log_path.read_text()[-3000:]}")
-            try:
-                if self.http.get("/healthz").status_code == 200:
-                    if self.view_port is not None:
-                        with socket.create_connection(("127.0.0.1", self.view_port), timeout=1.0):
-                            pass
-                    self.loop_pids.add(self.status()["loop"]["pid"])
-                    return
-            except (httpx.HTTPError, OSError):
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"server did not become ready in {timeout_s} s: {self.log_path.read_text()[-3000:]}")
-
-    def status(self) -> dict[str, Any]:
-        response = self.http.get("/api/status")
-        response.raise_for_status()
-        return dict(response.json())
-
-    def loop_pid(self) -> int:
-        pid = int(self.status()["loop"]["pid"])
-        self.loop_pids.add(pid)
-        return pid
-
-    def assist(self, timeout_s: float = 10.0) -> dict[str, Any]:
-        """POST /api/reset until the loop is out of the safe state; the safety state before the first reset."""
-        before = dict(self.status()["safety"])
-        deadline = time.monotonic() + timeout_s
-        while True:
-            response = self.http.post("/api/reset")
-            response.raise_for_status()
-            safety = response.json()
-            if not safety.get("safe_state", True):
-                return before
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the loop stays in the safe state: {safety}")
-            time.sleep(0.1)
-
-    def shm(self) -> LoopShm:
-        """The loop's shared memory, attached read-only in spirit (this process never writes it)."""
-        if self._shm is None:
-            found = sorted(SHM_DIR.glob(f"{SHM_PREFIX}{self.pid}-*"))
-            if len(found) != 1:
-                raise RuntimeError(f"expected one shared-memory segment of server {self.pid}, found {[p.name for p in found]}")
-            self._shm = LoopShm.attach(found[0].name, ShmLayout(), PERIOD_S)
-        return self._shm
-
-    def stop(self) -> None:
-        """End the server (SIGINT: uvicorn's graceful shutdown, the loop ramps to 0), then its whole session."""
-        self.http.close()
-        if self._shm is not None:
-            self._shm.close()
-            self._shm = None
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, signal.SIGCONT)
-                self.proc.send_signal(signal.SIGINT)
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        end_session(self.proc.pid)
-        deadline = time.monotonic() + 5.0
-        for pid in self.loop_pids:  # orphaned loop processes re-parented to us (become_subreaper)
-            while process_state(pid) not in (None, "Z") and time.monotonic() < deadline:
-                time.sleep(0.01)
-            reap(pid)
-        self._log.close()
 
 
 # --- the load --------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from benchmarks.serve_load import ServerProcess
+from server.process_sessions import ServerProcess
 from server.loop import shm as shm_words
 from server.process_sessions import process_state, reap
 

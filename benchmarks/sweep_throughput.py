@@ -2,7 +2,7 @@
 
     python benchmarks/sweep_throughput.py [--smoke] [--out FILE] [--duration-s 12]
 
-Starts `powersteer serve` (benchmarks.serve_load.ServerProcess, view off, the default worker pool)
+Starts `powersteer serve` (server.process_sessions.ServerProcess, view off, the default worker pool)
 and, over REST (POST /api/sweeps, then GET its Location every 0.05 s until the status is final):
 
   (a) cold   the first sweep after start: mass_kg × seed (6 × 2), one controller configuration →
@@ -28,7 +28,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import Bar, finish, now_utc, parser
-from benchmarks.serve_load import ServerProcess, process_cpu_s
+from benchmarks.serve_load import process_cpu_s
+from server.process_sessions import ServerProcess
 from server.experiments.runs import FINAL
 from server.process_sessions import become_subreaper
 

@@ -63,13 +63,10 @@ import httpx
 import numpy as np
 
 from hwio.emulator import EmulatorControl
-from server.loop.shm import SHM_DIR, SHM_PREFIX, LoopShm, ShmLayout
-from server.process_sessions import alive, become_subreaper, die_with_parent, end_session, free_port, reap
+from server.process_sessions import PERIOD_S, REPO, ServerProcess, alive, become_subreaper, die_with_parent
 from server.recording.csv_file import read_csv_rows
 from server.recording.mcap import read_mcap
 
-REPO = Path(__file__).resolve().parents[1]
-PERIOD_S = 1e-3
 RECOVERY_HOLD_S = 0.5
 """After a reset the loop must stay out of the safe state, ticking, this long, s."""
 SIGSTOP_S = {"server": 1.5, "loop": 0.5, "estop_port": 1.0, "guard": 2.0, "sim_worker": 2.0, "capture_writer": 2.0, "emulator": 0.5}
@@ -125,88 +122,6 @@ def fingerprint(pid: int) -> str:
     if numba and (zstd or "matplotlib" in maps):
         return "sim_worker"
     return "guard" if numba else "unknown"
-
-
-class Server:
-    """`python -m server.cli serve` on loopback in a session of its own, with a token; ended by PID."""
-
-    def __init__(self, serve_args: list[str], data_dir: Path, log_dir: Path, env: dict[str, str] | None = None,
-                 start_timeout_s: float = 120.0) -> None:
-        self.serve_args, self.data_dir, self.env = list(serve_args), data_dir, dict(env or {})
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.token = secrets.token_urlsafe(24)
-        self.headers = {"Authorization": f"Bearer {self.token}"}
-        log_dir.mkdir(parents=True, exist_ok=True)
-        self.log_path = log_dir / f"server-{self.port}.log"
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--viser-port", "0", "--estop-port", "0",
-               "--data-dir", str(data_dir), "--log-level", "warning", f"--token={self.token}", *self.serve_args]
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
-                                     preexec_fn=die_with_parent, env={**os.environ, **self.env})
-        self.http = httpx.Client(base_url=self.url, timeout=10.0, headers=self.headers)
-        self.loop_pids: set[int] = set()
-        self._shm: LoopShm | None = None
-        try:
-            self._wait_ready(start_timeout_s)
-        except BaseException:
-            self.stop()
-            raise
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def _wait_ready(self, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}): {self.log_path.read_text()[-3000:]}")
-            try:
-                if self.http.get("/api/status").status_code == 200:
-                    self.loop_pids.add(int(self.status()["loop"]["pid"]))
-                    return
-            except (httpx.HTTPError, OSError, KeyError, TypeError):
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"server did not start in {timeout_s} s: {self.log_path.read_text()[-3000:]}")
-
-    def status(self) -> dict[str, Any]:
-        r = self.http.get("/api/status")
-        r.raise_for_status()
-        return dict(r.json())
-
-    def loop_pid(self) -> int:
-        pid = int(self.status()["loop"]["pid"])
-        self.loop_pids.add(pid)
-        return pid
-
-    def shm(self) -> LoopShm:
-        """The loop's shared memory (kept across loop restarts; read only)."""
-        if self._shm is None:
-            found = sorted(SHM_DIR.glob(f"{SHM_PREFIX}{self.pid}-*"))
-            if len(found) != 1:
-                raise RuntimeError(f"expected one shared-memory segment of server {self.pid}, found {[p.name for p in found]}")
-            self._shm = LoopShm.attach(found[0].name, ShmLayout(), PERIOD_S)
-        return self._shm
-
-    def stop(self) -> None:
-        self.http.close()
-        if self._shm is not None:
-            self._shm.close()
-            self._shm = None
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, signal.SIGCONT)
-                self.proc.send_signal(signal.SIGINT)
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        end_session(self.proc.pid)
-        for pid in self.loop_pids:
-            reap(pid)
-        self._log.close()
 
 
 class Emulator:
@@ -518,7 +433,8 @@ class Rig:
 
     def __init__(self, work_dir: Path) -> None:
         self.work_dir = work_dir
-        self.server: Server | None = None
+        self.server: ServerProcess | None = None
+        self._servers_started = 0
         self.roles: dict[int, str] = {}
         self.data_dir: Path = work_dir
         """The server's data directory (each rig sets its own)."""
@@ -527,9 +443,14 @@ class Rig:
         self.waiting: list[threading.Thread] = []
         """Requests sent while a process is stopped, answered later (joined after the SIGCONT)."""
 
+    def _server_log(self) -> Path:
+        """Where the rig's next server writes its output (one file per start)."""
+        self._servers_started += 1
+        return self.work_dir / "logs" / f"server-{self.name}-{self._servers_started}.log"
+
     # server helpers
     @property
-    def s(self) -> Server:
+    def s(self) -> ServerProcess:
         assert self.server is not None
         return self.server
 
@@ -750,7 +671,8 @@ class SimRig(Rig):
         self.start()
 
     def start(self) -> None:
-        self.server = Server([], self.data_dir, self.work_dir / "logs", env={"POWERSTEER_GUARD_WORKERS": "1", "POWERSTEER_SIM_WORKERS": "1"})
+        self.server = ServerProcess([], self.data_dir, view=False, env={"POWERSTEER_GUARD_WORKERS": "1", "POWERSTEER_SIM_WORKERS": "1"},
+                                    log_path=self._server_log())
         self.roles = {}
         for pid, cmd in children(self.s.pid).items():  # at start: the guard's worker (the pool and the writer start on demand)
             if "multiprocessing.spawn" in cmd:
@@ -770,9 +692,9 @@ class CanRig(Rig):
         self.start()
 
     def start(self) -> None:
-        self.server = Server(["--backend", "can", "--can-interface", "socketcand", "--can-channel", "can0",
+        self.server = ServerProcess(["--backend", "can", "--can-interface", "socketcand", "--can-channel", "can0",
                               "--backend-option", "host=127.0.0.1", "--backend-option", f"port={self.emulator.port}"],
-                             self.data_dir, self.work_dir / "logs", env={"POWERSTEER_GUARD_WORKERS": "1"})
+                             self.data_dir, view=False, env={"POWERSTEER_GUARD_WORKERS": "1"}, log_path=self._server_log())
         self.roles = {pid: "guard" for pid, cmd in children(self.s.pid).items() if "multiprocessing.spawn" in cmd}
         self.ensure_assisting()  # the real bike starts latched
         self.set_law()
